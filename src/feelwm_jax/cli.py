@@ -1,0 +1,195 @@
+"""The ``feelwm`` command."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _build_config(args):
+    from feelwm_jax.config import get_preset
+
+    cfg = get_preset(args.preset)
+    model = cfg.model.with_variant(args.variant)
+    train = cfg.train
+    if args.batch_size is not None:
+        train = dataclasses.replace(train, batch_size=args.batch_size)
+    if args.seed is not None:
+        train = dataclasses.replace(train, seed=args.seed)
+    return dataclasses.replace(cfg, model=model, train=train)
+
+
+def _make_source(args, cfg):
+    """The batch source a run trains on. Each source offers iterate(start), batch(i, stream=1)
+    for held-out evaluation, positive_fraction and a JSON-able description."""
+    if args.synthetic:
+        from feelwm_jax.synthetic import SyntheticSource
+
+        src = SyntheticSource(cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed)
+        return src, {"kind": "synthetic", "seed": cfg.train.seed}
+    raise SystemExit("feelwm train: choose a data source (--synthetic)")
+
+
+def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical: bool) -> dict:
+    import jax
+
+    from feelwm_jax.metrics import roc_auc
+
+    sums: dict[str, float] = {}
+    labels, scores = [], []
+    for i in range(num_batches):
+        batch = source.batch(i, stream=1)
+        metrics, outputs = eval_step(params, batch, pos_weight)
+        for k, v in jax.device_get(metrics).items():
+            sums[k] = sums.get(k, 0.0) + float(v) / num_batches
+        if physical:
+            mask = np.asarray(batch.valid) > 0
+            labels.append(np.asarray(batch.labels)[mask])
+            scores.append(np.asarray(outputs.risk_logit)[mask])
+    if physical:
+        sums["failure_auc"] = roc_auc(np.concatenate(labels), np.concatenate(scores))
+    return sums
+
+
+def cmd_train(args) -> int:
+    import jax
+
+    from feelwm_jax import checkpoint, train
+    from feelwm_jax.losses import pos_weight_from_frequency
+
+    cfg = _build_config(args)
+    out = Path(args.out)
+    ckpt_dir = out / "checkpoints"
+    source, source_desc = _make_source(args, cfg)
+    total_steps = args.steps
+    optimizer = train.make_optimizer(cfg.train, total_steps)
+    state = train.init_train_state(jax.random.key(cfg.train.seed), cfg, optimizer)
+    existing = checkpoint.latest_checkpoint(ckpt_dir)
+    if existing is not None and not args.resume:
+        print(f"error: {ckpt_dir} already holds checkpoints ({existing.name}); pass --resume to continue "
+              "that run or choose another --out", file=sys.stderr)
+        return 2
+    if existing is not None:
+        meta = checkpoint.read_meta(existing)
+        if meta["extra"].get("total_steps") != total_steps:
+            print(f"error: {existing} belongs to a {meta['extra'].get('total_steps')}-step run; "
+                  f"resume it with --steps {meta['extra'].get('total_steps')}", file=sys.stderr)
+            return 2
+        state, meta = checkpoint.load_checkpoint(existing, cfg, jax.eval_shape(lambda: state))
+        print(f"resuming from {existing} at step {int(state.step)}")
+    pos_weight = pos_weight_from_frequency(source.positive_fraction)
+    train_step = train.make_train_step(cfg, optimizer, total_steps)
+    eval_step = train.make_eval_step(cfg)
+    physical = cfg.model.physical_heads
+    print(f"feelwm train: preset {cfg.name}, variant {cfg.model.variant}, {total_steps} steps, "
+          f"batch {cfg.train.batch_size}, positive fraction {source.positive_fraction:.3f} "
+          f"(pos_weight {pos_weight:.2f}), out {out}", flush=True)
+    initial = _evaluate(eval_step, state.params, source, pos_weight, args.eval_batches, physical)
+    t0 = time.perf_counter()
+    start_step = int(state.step)
+    try:
+        state, history = train.train_loop(
+            state, train_step, source.iterate(start_step), num_steps=total_steps, pos_weight=pos_weight,
+            log_every=args.log_every, checkpoint_dir=ckpt_dir, checkpoint_every=args.checkpoint_every,
+            config=cfg, checkpoint_extra={"total_steps": total_steps, "source": source_desc},
+            log=lambda s: print(s, flush=True),
+        )
+    except train.NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    elapsed = time.perf_counter() - t0
+    final = _evaluate(eval_step, state.params, source, pos_weight, args.eval_batches, physical)
+    summary = {
+        "preset": cfg.name,
+        "variant": cfg.model.variant,
+        "steps": int(state.step),
+        "batch_size": cfg.train.batch_size,
+        "initial_loss": initial["loss"],
+        "final_loss": final["loss"],
+        **{k: v for k, v in final.items() if k.startswith("loss_") or k == "failure_auc"},
+        "initial_terms": {k: v for k, v in initial.items() if k.startswith("loss_")},
+        "eval": "autoregressive rollout on held-out batches, no dropout",
+        "train_loss_last": train.summarize(history).get("loss"),
+        "steps_per_s": (len(history) / elapsed) if history else None,
+        "checkpoint": str(checkpoint.latest_checkpoint(ckpt_dir)),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_config(args) -> int:
+    import jax
+
+    from feelwm_jax import model
+    from feelwm_jax.config import get_preset
+
+    cfg = get_preset(args.preset)
+    cfg = dataclasses.replace(cfg, model=cfg.model.with_variant(args.variant))
+    shapes = jax.eval_shape(lambda: model.init_params(jax.random.key(0), cfg.model))
+    n = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes))
+    print(json.dumps({**cfg.to_dict(), "num_params": n}, indent=2))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from feelwm_jax.benchmarking import bench_train_step
+
+    result = bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters)
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from feelwm_jax.config import PRESETS, VARIANTS
+
+    parser = argparse.ArgumentParser(prog="feelwm", description="Feel-WM world model in pure JAX")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a world model and write checkpoints")
+    src = t.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", action="store_true", help="train on the synthetic sequence source")
+    t.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    t.add_argument("--variant", choices=sorted(VARIANTS), default="full")
+    t.add_argument("--steps", type=int, required=True, help="total optimizer steps of the run")
+    t.add_argument("--out", required=True, help="run folder (checkpoints/, summary.json)")
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--log-every", type=int, default=50)
+    t.add_argument("--checkpoint-every", type=int, default=500)
+    t.add_argument("--eval-batches", type=int, default=4)
+    t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    t.set_defaults(func=cmd_train)
+
+    c = sub.add_parser("config", help="print a preset's config and parameter count")
+    c.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    c.add_argument("--variant", choices=sorted(VARIANTS), default="full")
+    c.set_defaults(func=cmd_config)
+
+    b = sub.add_parser("bench", help="benchmarks that print JSON")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bt = bsub.add_parser("train-step", help="train_step compile time and samples/s")
+    bt.add_argument("--presets", nargs="+", default=["tiny", "cpu"], choices=sorted(PRESETS))
+    bt.add_argument("--batch-size", type=int, default=None, help="default: each preset's batch size")
+    bt.add_argument("--iters", type=int, default=5, help="timed steady-state steps")
+    bt.add_argument("--json", action="store_true", help="one-line JSON")
+    bt.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) < 1:
+        print("error: --steps must be >= 1", file=sys.stderr)
+        return 2
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""Frozen configuration dataclasses and the named presets.
+
+Every number marked (paper) comes from the Feel-WM paper's Methods and Implementation Details; the
+rest is our choice and says so. Configs are static (hashable) arguments of jitted functions: derive
+values through properties, shrink them in tests with ``dataclasses.replace``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+# Action layout shared by the model, the sampler and the planner: body-frame pose change
+# (dx [m], dy [m], dpsi [rad]) over a duration dt [s].
+ACTION_DIM = 4
+
+# The three compared models of the paper as flags of one model:
+# name -> (proprio_input, physical_heads)
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "visual": (False, False),  # visual-only WM: no proprio input, no physical heads
+    "noprop": (False, True),  # Feel-WM w/o proprio: heads kept, input dropped
+    "full": (True, True),  # Feel-WM
+}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The world model's architecture.
+
+    Shapes used throughout: T context frames, N patch tokens per frame, E encoder token dim,
+    D model width, W proprio window samples, C proprio channels, P physical target channels,
+    H rollout horizon.
+    """
+
+    context_frames: int = 4  # T = k + 1 (paper: k = 3)
+    horizon: int = 8  # H (paper)
+    num_tokens: int = 256  # N, DINOv2 ViT-B/14 at 224 px (paper)
+    token_dim: int = 768  # E (paper)
+    width: int = 768  # D, model width (ours: equal to E, as DINO-WM's predictor)
+    depth: int = 6  # transformer layers (paper)
+    num_heads: int = 8  # (paper)
+    mlp_ratio: int = 4  # (paper)
+    dropout: float = 0.1  # (paper)
+    proprio_window: int = 50  # W samples over 0.5 s at 100 Hz (paper)
+    proprio_channels: int = 21  # C: IMU accel 3, gyro 3, body vel 3, rpy 3, wheel speed 4, torque 4, v_g 1
+    proprio_embed_dim: int = 128  # (paper)
+    # 1-D CNN of the proprio encoder: (out_channels, kernel, stride) per layer (ours).
+    proprio_conv: tuple[tuple[int, int, int], ...] = ((32, 5, 2), (64, 5, 2), (128, 3, 2))
+    film_hidden: int = 256  # hidden width of the FiLM conditioning MLP (ours)
+    head_hidden: int = 256  # hidden width of the pooled proprio / risk heads (ours)
+    num_targets: int = 4  # P: roughness, angular instability, slip, slope (legged robot: 5)
+    proprio_input: bool = True  # variant flag: condition on the proprio window
+    physical_heads: bool = True  # variant flag: predict proprio features and failure risk
+    resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
+    layer_norm_eps: float = 1e-5
+
+    def __post_init__(self) -> None:
+        if self.proprio_input and not self.physical_heads:
+            raise ValueError(
+                "proprio_input=True needs physical_heads=True: the rollout advances the proprio "
+                "conditioning from the predicted proprio features"
+            )
+        if self.width % self.num_heads:
+            raise ValueError(f"width {self.width} is not divisible by num_heads {self.num_heads}")
+        for name in ("context_frames", "horizon", "num_tokens", "token_dim", "width", "depth"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def variant(self) -> str:
+        for name, flags in VARIANTS.items():
+            if flags == (self.proprio_input, self.physical_heads):
+                return name
+        raise AssertionError("unreachable: __post_init__ rejects other flag combinations")
+
+    def with_variant(self, name: str) -> ModelConfig:
+        if name not in VARIANTS:
+            raise ValueError(f"unknown variant {name!r}; choose one of {sorted(VARIANTS)}")
+        proprio_input, physical_heads = VARIANTS[name]
+        return dataclasses.replace(self, proprio_input=proprio_input, physical_heads=physical_heads)
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.num_heads
+
+    @property
+    def mlp_hidden(self) -> int:
+        return self.width * self.mlp_ratio
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """Tokens per frame inside the transformer (M with the resampler, else N)."""
+        return self.resampler_latents or self.num_tokens
+
+    @property
+    def cond_dim(self) -> int:
+        """FiLM conditioning input: the action, plus the proprio embedding when used."""
+        return ACTION_DIM + (self.proprio_embed_dim if self.proprio_input else 0)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Objective, scheduled sampling and optimizer."""
+
+    batch_size: int = 64  # (paper)
+    epochs: int = 20  # (paper)
+    warmup_epochs: float = 1.0  # (paper) then cosine decay
+    learning_rate: float = 6e-4  # (paper)
+    weight_decay: float = 0.05  # (paper); not applied to norms, biases and embeddings
+    adam_b1: float = 0.9  # optax / torch default (ours)
+    adam_b2: float = 0.999
+    grad_clip_norm: float = 1.0  # global-norm clipping (ours; the paper does not say)
+    lambda_prop: float = 0.5  # lambda_p (paper)
+    lambda_fail: float = 1.0  # lambda_c (paper)
+    cosine_weight: float = 0.1  # cosine-distance weight in the visual loss (paper)
+    # Per-channel weights of the proprio regression (ours: equal).
+    prop_channel_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    physical_horizon_s: float = 1.0  # H_p: physical losses only on steps within 1 s (paper)
+    step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
+    # Teacher forcing probability: tf_start until tf_hold_frac of training, then linear to
+    # tf_end at tf_decay_end_frac, then tf_end (paper: 1.0, first quarter, next half, 0.5).
+    tf_start: float = 1.0
+    tf_end: float = 0.5
+    tf_hold_frac: float = 0.25
+    tf_decay_end_frac: float = 0.75
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not 0.0 <= self.tf_hold_frac <= self.tf_decay_end_frac <= 1.0:
+            raise ValueError("need 0 <= tf_hold_frac <= tf_decay_end_frac <= 1")
+        if any(dt <= 0 for dt in self.step_durations_s):
+            raise ValueError(f"step durations must be positive, got {self.step_durations_s}")
+
+
+@dataclass(frozen=True)
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    name: str = "custom"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        return cls(
+            model=_dataclass_from_dict(ModelConfig, d["model"]),
+            train=_dataclass_from_dict(TrainConfig, d["train"]),
+            name=d.get("name", "custom"),
+        )
+
+
+def _tupleize(value: Any) -> Any:
+    """JSON turns tuples into lists; frozen configs need hashable tuples back."""
+    if isinstance(value, list):
+        return tuple(_tupleize(v) for v in value)
+    return value
+
+
+def _dataclass_from_dict(cls, d: dict[str, Any]):
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {unknown}")
+    return cls(**{k: _tupleize(v) for k, v in d.items()})
+
+
+def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Lines naming every field where two configs (or their dicts) differ."""
+    da = a if isinstance(a, dict) else dataclasses.asdict(a)
+    db = b if isinstance(b, dict) else dataclasses.asdict(b)
+    lines = []
+    for key in sorted(set(da) | set(db)):
+        va, vb = _tupleize(da.get(key, "<missing>")), _tupleize(db.get(key, "<missing>"))
+        if isinstance(va, dict) and isinstance(vb, dict):
+            lines += config_diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            lines.append(f"{prefix}{key}: {va!r} != {vb!r}")
+    return lines
+
+
+# ----------------------------------------------------------------------------------------------
+# Presets: named functions, so each one reads as a diff against the paper.
+
+
+def paper() -> Config:
+    """The paper's model and training: DINOv2 ViT-B/14 tokens, 6 layers x 8 heads. GPU-sized."""
+    return Config(model=ModelConfig(), train=TrainConfig(), name="paper")
+
+
+def onboard() -> Config:
+    """paper + a perceiver resampler (256 -> 32 latents per frame) for onboard planning."""
+    base = paper()
+    return dataclasses.replace(
+        base, model=dataclasses.replace(base.model, resampler_latents=32), name="onboard"
+    )
+
+
+def cpu() -> Config:
+    """The demo size for a 2-core CPU: the cheap encoder's 4x4 grid on 64x64 RGB-D frames."""
+    model = ModelConfig(
+        num_tokens=16,
+        token_dim=64,
+        width=128,
+        depth=4,
+        num_heads=4,
+        proprio_embed_dim=64,
+        proprio_conv=((32, 5, 2), (64, 5, 2), (64, 3, 2)),
+        film_hidden=128,
+        head_hidden=128,
+    )
+    return Config(model=model, train=TrainConfig(batch_size=32), name="cpu")
+
+
+def tiny() -> Config:
+    """Unit-test size: compiles in seconds, trains in seconds."""
+    model = ModelConfig(
+        num_tokens=4,
+        token_dim=16,
+        width=32,
+        depth=2,
+        num_heads=2,
+        dropout=0.0,
+        proprio_channels=4,
+        proprio_embed_dim=16,
+        proprio_conv=((16, 5, 2), (16, 3, 2)),
+        film_hidden=32,
+        head_hidden=32,
+    )
+    return Config(model=model, train=TrainConfig(batch_size=16, learning_rate=3e-3), name="tiny")
+
+
+PRESETS = {"tiny": tiny, "cpu": cpu, "paper": paper, "onboard": onboard}
+
+
+def get_preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()

@@ -1,0 +1,314 @@
+"""The Feel-WM world model as pure functions over a parameter pytree.
+
+Shapes (unbatched; vmap over batch or candidates outside): T context frames, N patch tokens per
+frame, E encoder token dim, D model width, S tokens per frame inside the transformer (N, or M
+latents with the perceiver resampler), W proprio window samples, C proprio channels, Pe proprio
+embedding dim, P physical target channels, H rollout horizon.
+
+One ``step`` maps a window of T frames (tokens, proprio conditioning, actions) to the next frame's
+tokens, physical features and a failure logit. ``unroll`` scans it over H steps, sliding the
+window: teacher-forced training, scheduled sampling and the planner's rollout are that one scan.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from feelwm_jax import nn
+from feelwm_jax.config import ACTION_DIM, ModelConfig
+
+Params = dict
+
+
+class StepOutput(NamedTuple):
+    tokens: jax.Array  # [N, E] predicted next-frame tokens
+    proprio: jax.Array | None  # [P] predicted physical features (None without physical heads)
+    risk_logit: jax.Array | None  # [] failure logit of this step (None without physical heads)
+
+
+class Context(NamedTuple):
+    """What the rollout starts from: the last T frames and their proprio conditioning."""
+
+    tokens: jax.Array  # [T, N, E]
+    cond: jax.Array | None  # [T, Pe] proprio embeddings (None without proprio input)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameters
+
+
+def init_params(key, cfg: ModelConfig) -> Params:
+    """All parameters of the model; which subtrees exist follows the variant flags."""
+    return nn.materialize(key, param_spec(cfg))
+
+
+def param_spec(cfg: ModelConfig) -> Params:
+    """Shapes and initialisers of every parameter (``nn.Init`` leaves)."""
+    d, e = cfg.width, cfg.token_dim
+    spec: Params = {
+        "film": nn.init_film(cfg.cond_dim, e, cfg.film_hidden),
+        "in_proj": nn.init_dense(e, d),
+        "emb_spatial": nn.normal((cfg.num_tokens, d)),
+        "emb_temporal": nn.normal((cfg.context_frames, d)),
+        "blocks": nn.stack(_block_spec(cfg), cfg.depth),  # scanned layers, stacked on axis 0
+        "final_norm": nn.init_layernorm(d),
+        "head_visual": {"norm": nn.init_layernorm(d), "out": nn.init_dense(d, e)},
+    }
+    if cfg.proprio_input:
+        spec["proprio_enc"] = _proprio_encoder_spec(cfg)
+        # Predicted physical features re-enter the conditioning input through this projection.
+        spec["feedback"] = nn.init_dense(cfg.num_targets, cfg.proprio_embed_dim)
+    if cfg.physical_heads:
+        for name, out in (("head_proprio", cfg.num_targets), ("head_risk", 1)):
+            spec[name] = {"norm": nn.init_layernorm(d), "mlp": nn.init_mlp(d, cfg.head_hidden, out)}
+    if cfg.resampler_latents:
+        spec["resampler"] = {
+            "emb_latents": nn.normal((cfg.resampler_latents, d)),
+            "compress": _cross_block_spec(cfg),
+            "restore": _cross_block_spec(cfg),
+        }
+    return spec
+
+
+def _block_spec(cfg: ModelConfig) -> Params:
+    return {
+        "norm1": nn.init_layernorm(cfg.width),
+        "attn": nn.init_attention(cfg.width),
+        "norm2": nn.init_layernorm(cfg.width),
+        "mlp": nn.init_mlp(cfg.width, cfg.mlp_hidden),
+    }
+
+
+def _cross_block_spec(cfg: ModelConfig) -> Params:
+    d = cfg.width
+    return {
+        "norm_q": nn.init_layernorm(d),
+        "norm_kv": nn.init_layernorm(d),
+        "attn": nn.init_attention(d),
+        "norm_mlp": nn.init_layernorm(d),
+        "mlp": nn.init_mlp(d, cfg.mlp_hidden),
+    }
+
+
+def _proprio_encoder_spec(cfg: ModelConfig) -> Params:
+    spec, c_in = {}, cfg.proprio_channels
+    for i, (c_out, kernel, _stride) in enumerate(cfg.proprio_conv):
+        spec[f"conv{i}"] = nn.init_conv1d(c_in, c_out, kernel)
+        c_in = c_out
+    spec["out"] = nn.init_dense(c_in, cfg.proprio_embed_dim)
+    return spec
+
+
+# ----------------------------------------------------------------------------------------------
+# Pieces
+
+
+def encode_proprio(params: Params, cfg: ModelConfig, window: jax.Array) -> jax.Array:
+    """1-D CNN over the high-rate window, mean-pooled over time. [..., W, C] -> [..., Pe]."""
+    if window.shape[-2:] != (cfg.proprio_window, cfg.proprio_channels):
+        raise ValueError(
+            f"proprio window must be [..., {cfg.proprio_window}, {cfg.proprio_channels}], "
+            f"got {tuple(window.shape)}"
+        )
+    p = params["proprio_enc"]
+
+    def one(x):  # [W, C]
+        for i, (_c, _k, stride) in enumerate(cfg.proprio_conv):
+            x = jax.nn.gelu(nn.conv1d(p[f"conv{i}"], x, stride), approximate=True)
+        return nn.dense(p["out"], jnp.mean(x, axis=0))
+
+    flat = window.reshape((-1,) + window.shape[-2:])
+    return jax.vmap(one)(flat).reshape(window.shape[:-2] + (cfg.proprio_embed_dim,))
+
+
+def frame_causal_mask(num_frames: int, tokens_per_frame: int) -> jax.Array:
+    """[T*S, T*S] bool: a token attends to every token of its own and earlier frames."""
+    frame = jnp.arange(num_frames * tokens_per_frame) // tokens_per_frame
+    return frame[None, :] <= frame[:, None]
+
+
+def _block(p: Params, x: jax.Array, mask: jax.Array, cfg: ModelConfig, key) -> jax.Array:
+    """Pre-norm transformer block. x [L, D]."""
+    k_attn, k_res1, k_mlp, k_res2 = jax.random.split(key, 4) if key is not None else (None,) * 4
+    h = nn.layernorm(p["norm1"], x, cfg.layer_norm_eps)
+    h = nn.attention(p["attn"], h, h, mask, cfg.num_heads, key=k_attn, rate=cfg.dropout)
+    x = x + nn.dropout(k_res1, h, cfg.dropout)
+    h = nn.mlp(p["mlp"], nn.layernorm(p["norm2"], x, cfg.layer_norm_eps), key=k_mlp, rate=cfg.dropout)
+    return x + nn.dropout(k_res2, h, cfg.dropout)
+
+
+def _cross_block(p: Params, q: jax.Array, kv: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """Perceiver-style cross-attention block: queries q [Q, D] read kv [K, D]."""
+    eps = cfg.layer_norm_eps
+    h = nn.attention(
+        p["attn"], nn.layernorm(p["norm_q"], q, eps), nn.layernorm(p["norm_kv"], kv, eps), None,
+        cfg.num_heads,
+    )
+    q = q + h
+    return q + nn.mlp(p["mlp"], nn.layernorm(p["norm_mlp"], q, eps))
+
+
+def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None) -> jax.Array:
+    """Frame-block-causal transformer. x [T, S, D] -> final-normed [T, S, D]."""
+    t, s, d = x.shape
+    mask = frame_causal_mask(t, s)
+    keys = jax.random.split(key, cfg.depth) if key is not None else None
+
+    def layer(h, xs):
+        p, k = xs
+        return _block(p, h, mask, cfg, k), None
+
+    # Layers are stacked on a leading axis and scanned: one compiled block, whatever the depth.
+    h, _ = jax.lax.scan(layer, x.reshape(t * s, d), (params["blocks"], keys))
+    return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps).reshape(t, s, d)
+
+
+def step(
+    params: Params,
+    cfg: ModelConfig,
+    tokens: jax.Array,
+    cond: jax.Array | None,
+    actions: jax.Array,
+    *,
+    key=None,
+) -> StepOutput:
+    """Predict frame t+1 from the window of frames t-T+1 .. t.
+
+    tokens [T, N, E]; cond [T, Pe] proprio embeddings (None without proprio input);
+    actions [T, 4], actions[i] the pose change from window frame i to the frame after it.
+    ``key`` enables dropout (training); None is evaluation.
+    """
+    # FiLM: each frame's tokens are modulated by its step's action and its proprio state.
+    c = actions if cond is None else jnp.concatenate([actions, cond], axis=-1)
+    x = nn.film(params["film"], tokens, c)  # [T, N, E]
+    x = nn.dense(params["in_proj"], x) + params["emb_spatial"][None] + params["emb_temporal"][:, None]
+    if cfg.resampler_latents:
+        rp = params["resampler"]
+        lat = jnp.broadcast_to(rp["emb_latents"], (x.shape[0],) + rp["emb_latents"].shape)
+        lat = jax.vmap(lambda q, kv: _cross_block(rp["compress"], q, kv, cfg))(lat, x)
+        h = dynamics(params, cfg, lat + params["emb_temporal"][:, None], key)[-1]  # [M, D]
+        h = _cross_block(rp["restore"], x[-1], h, cfg)  # back to the N-token grid [N, D]
+    else:
+        h = dynamics(params, cfg, x, key)[-1]  # [N, D], the current frame's representation
+    eps = cfg.layer_norm_eps
+    hv = params["head_visual"]
+    next_tokens = nn.dense(hv["out"], nn.layernorm(hv["norm"], h, eps))
+    if not cfg.physical_heads:
+        return StepOutput(next_tokens, None, None)
+    # What the robot will undergo is a property of the whole view: pool across patches first.
+    pooled = jnp.mean(h, axis=0)
+    hp, hr = params["head_proprio"], params["head_risk"]
+    proprio = nn.mlp(hp["mlp"], nn.layernorm(hp["norm"], pooled, eps))
+    risk = nn.mlp(hr["mlp"], nn.layernorm(hr["norm"], pooled, eps))[0]
+    return StepOutput(next_tokens, proprio, risk)
+
+
+def feedback(params: Params, proprio: jax.Array) -> jax.Array:
+    """Project predicted physical features [..., P] back into the conditioning input [..., Pe]."""
+    return nn.dense(params["feedback"], proprio)
+
+
+# ----------------------------------------------------------------------------------------------
+# The rollout
+
+
+def unroll(
+    params: Params,
+    cfg: ModelConfig,
+    context: Context,
+    actions: jax.Array,
+    *,
+    teacher: Context | None = None,
+    teacher_force: jax.Array | bool = False,
+    key=None,
+) -> StepOutput:
+    """H autoregressive steps of ``step`` with a sliding window. Returns outputs stacked [H, ...].
+
+    context: the first window, tokens [T, N, E], cond [T, Pe] | None.
+    actions [T+H-1, 4]: the window's past actions then the H planned ones.
+    teacher: ground-truth future frames (tokens [H, N, E], cond [H, Pe] | None). When
+    ``teacher_force`` (a scalar bool, one decision for the whole rollout) is true, the window
+    advances with those instead of the model's own predictions.
+    """
+    t, h = cfg.context_frames, cfg.horizon
+    if actions.shape != (t + h - 1, ACTION_DIM):
+        raise ValueError(f"actions must be [T+H-1, 4] = {(t + h - 1, ACTION_DIM)}, got {actions.shape}")
+    keys = jax.random.split(key, h) if key is not None else None
+
+    def body(window: Context, xs):
+        j, k, gt = xs
+        act = jax.lax.dynamic_slice_in_dim(actions, j, t, axis=0)
+        out = step(params, cfg, window.tokens, window.cond, act, key=k)
+        new_tokens = out.tokens
+        new_cond = feedback(params, out.proprio) if cfg.proprio_input else None
+        if gt is not None:
+            new_tokens = jnp.where(teacher_force, gt.tokens, new_tokens)
+            if new_cond is not None:
+                new_cond = jnp.where(teacher_force, gt.cond, new_cond)
+        tokens = jnp.concatenate([window.tokens[1:], new_tokens[None]], axis=0)
+        cond = None if new_cond is None else jnp.concatenate([window.cond[1:], new_cond[None]], axis=0)
+        return Context(tokens, cond), out
+
+    _, outs = jax.lax.scan(body, context, (jnp.arange(h), keys, teacher))
+    return outs
+
+
+def encode_context(
+    params: Params, cfg: ModelConfig, tokens: jax.Array, proprio: jax.Array | None
+) -> Context:
+    """Context from raw inputs: tokens [T, N, E], proprio windows [T, W, C] (ignored without input)."""
+    want = (cfg.context_frames, cfg.num_tokens, cfg.token_dim)
+    if tuple(tokens.shape) != want:
+        raise ValueError(f"context tokens must be [T, N, E] = {want}, got {tuple(tokens.shape)}")
+    if not cfg.proprio_input:
+        return Context(tokens, None)
+    if proprio is None:
+        raise ValueError("this model conditions on proprioception: pass proprio windows [T, W, C]")
+    want_p = (cfg.context_frames, cfg.proprio_window, cfg.proprio_channels)
+    if tuple(proprio.shape) != want_p:
+        raise ValueError(f"context proprio must be [T, W, C] = {want_p}, got {tuple(proprio.shape)}")
+    return Context(tokens, encode_proprio(params, cfg, proprio))
+
+
+def rollout(
+    params: Params,
+    cfg: ModelConfig,
+    context_tokens: jax.Array,
+    context_proprio: jax.Array | None,
+    actions: jax.Array,
+) -> StepOutput:
+    """The planner's rollout: H steps on the model's own predictions, no dropout.
+
+    context_tokens [T, N, E], context_proprio [T, W, C] | None, actions [T+H-1, 4]
+    -> tokens [H, N, E], proprio [H, P] | None, risk_logit [H] | None.
+    """
+    context = encode_context(params, cfg, context_tokens, context_proprio)
+    return unroll(params, cfg, context, actions)
+
+
+def forward_train(
+    params: Params,
+    cfg: ModelConfig,
+    tokens: jax.Array,
+    proprio: jax.Array,
+    actions: jax.Array,
+    teacher_force: jax.Array | bool,
+    key=None,
+) -> StepOutput:
+    """One training sample: tokens [T+H, N, E], proprio [T+H, W, C], actions [T+H-1, 4].
+
+    With ``teacher_force`` the whole rollout consumes ground-truth frames (tokens and the proprio
+    encoder on the real windows); otherwise its own predictions, exactly as ``rollout``.
+    """
+    t = cfg.context_frames
+    cond = encode_proprio(params, cfg, proprio) if cfg.proprio_input else None
+    context = Context(tokens[:t], None if cond is None else cond[:t])
+    teacher = Context(tokens[t:], None if cond is None else cond[t:])
+    return unroll(params, cfg, context, actions, teacher=teacher, teacher_force=teacher_force, key=key)
+
+
+def count_params(params: Params) -> int:
+    return sum(int(x.size) for x in jax.tree_util.tree_leaves(params))

@@ -1,0 +1,180 @@
+"""Pure init/apply layer pairs over plain parameter dicts.
+
+Each layer is ``init_x(...) -> spec`` and ``x(params, inputs, ...) -> outputs``. An init returns a
+*spec*: the same nested dict with an ``Init`` (shape, std or constant) at every leaf, and
+``materialize(key, spec)`` draws every random leaf from ONE normal sample. One draw instead of one
+per tensor matters here: XLA:CPU spends ~0.3 s compiling each separate threefry call, which made
+initialising even the tiny model take seconds.
+
+Leaf names are fixed so that flat key paths select them: ``w`` (dense and conv kernels: the only
+leaves that get weight decay), ``b`` (biases), ``scale``/``bias`` (layer norm), ``emb_*``
+(embeddings). Apply functions work on any leading batch shape unless noted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Params = dict
+
+# Std for kernels and embeddings, as ViT / DINO-WM initialise linear layers (normal clipped at 2 std).
+INIT_STD = 0.02
+
+
+@dataclass(frozen=True)
+class Init:
+    """A parameter leaf to create: normal(0, std) clipped at +-2 std, or a constant when std == 0."""
+
+    shape: tuple[int, ...]
+    std: float = 0.0
+    value: float = 0.0
+
+
+def _is_init(x) -> bool:
+    return isinstance(x, Init)
+
+
+def normal(shape, std: float = INIT_STD) -> Init:
+    return Init(tuple(shape), std=std)
+
+
+def stack(spec, n: int):
+    """The spec of ``n`` independent copies stacked on a leading axis (scanned layers)."""
+    return jax.tree_util.tree_map(lambda i: Init((n,) + i.shape, i.std, i.value), spec, is_leaf=_is_init)
+
+
+def materialize(key, spec) -> Params:
+    """Arrays for a spec; all random leaves come from a single normal draw, carved in leaf order."""
+    leaves, treedef = jax.tree_util.tree_flatten(spec, is_leaf=_is_init)
+    sizes = [int(np.prod(leaf.shape)) if leaf.std > 0 else 0 for leaf in leaves]
+    flat = jnp.clip(jax.random.normal(key, (max(sum(sizes), 1),), jnp.float32), -2.0, 2.0)
+    out, offset = [], 0
+    for leaf, size in zip(leaves, sizes, strict=True):
+        if leaf.std > 0:
+            out.append(leaf.std * flat[offset : offset + size].reshape(leaf.shape))
+            offset += size
+        else:
+            out.append(jnp.full(leaf.shape, leaf.value, jnp.float32))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def init_dense(d_in: int, d_out: int, *, zero: bool = False, std: float = INIT_STD) -> Params:
+    return {"w": Init((d_in, d_out)) if zero else normal((d_in, d_out), std), "b": Init((d_out,))}
+
+
+def dense(p: Params, x: jax.Array) -> jax.Array:
+    """x [..., d_in] -> [..., d_out]."""
+    return jnp.einsum("...i,io->...o", x, p["w"]) + p["b"]
+
+
+def init_layernorm(dim: int) -> Params:
+    return {"scale": Init((dim,), value=1.0), "bias": Init((dim,))}
+
+
+def layernorm(p: Params, x: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """Normalise the last axis (torch.nn.LayerNorm semantics, biased variance)."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def dropout(key, x: jax.Array, rate: float) -> jax.Array:
+    """Inverted dropout; identity when ``key`` is None (evaluation) or the rate is zero."""
+    if key is None or rate == 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0)
+
+
+def init_attention(dim: int, kv_dim: int | None = None) -> Params:
+    kv_dim = dim if kv_dim is None else kv_dim
+    return {
+        "q": init_dense(dim, dim),
+        "k": init_dense(kv_dim, dim),
+        "v": init_dense(kv_dim, dim),
+        "o": init_dense(dim, dim),
+    }
+
+
+def attention(
+    p: Params,
+    x_q: jax.Array,
+    x_kv: jax.Array,
+    mask: jax.Array | None,
+    num_heads: int,
+    *,
+    key=None,
+    rate: float = 0.0,
+) -> jax.Array:
+    """Multi-head attention with an explicit boolean mask.
+
+    x_q [Q, D], x_kv [K, Dkv], mask [Q, K] (True = may attend) or None -> [Q, D].
+    Unbatched: vmap it for batches. Dropout (``key``) applies to the attention probabilities.
+    """
+    q = dense(p["q"], x_q)
+    k = dense(p["k"], x_kv)
+    v = dense(p["v"], x_kv)
+    d = q.shape[-1]
+    if d % num_heads:
+        raise ValueError(f"attention width {d} is not divisible by {num_heads} heads")
+    hd = d // num_heads
+    q = q.reshape(q.shape[0], num_heads, hd)
+    k = k.reshape(k.shape[0], num_heads, hd)
+    v = v.reshape(v.shape[0], num_heads, hd)
+    logits = jnp.einsum("qhd,khd->hqk", q, k) / math.sqrt(hd)
+    if mask is not None:
+        if mask.shape != (x_q.shape[0], x_kv.shape[0]):
+            raise ValueError(f"mask shape {mask.shape} != expected {(x_q.shape[0], x_kv.shape[0])}")
+        logits = jnp.where(mask[None], logits, jnp.finfo(logits.dtype).min)
+    probs = jax.nn.softmax(logits, axis=-1)
+    probs = dropout(key, probs, rate)
+    out = jnp.einsum("hqk,khd->qhd", probs, v).reshape(x_q.shape[0], d)
+    return dense(p["o"], out)
+
+
+def init_mlp(dim: int, hidden: int, d_out: int | None = None) -> Params:
+    return {"fc1": init_dense(dim, hidden), "fc2": init_dense(hidden, d_out or dim)}
+
+
+def mlp(p: Params, x: jax.Array, *, key=None, rate: float = 0.0) -> jax.Array:
+    """Two dense layers with a tanh-approximate GELU between (torch GELU(approximate="tanh")).
+
+    The exact erf GELU costs as much as the matmul beside it on XLA:CPU; the tanh form is ~40 % cheaper.
+    """
+    h = jax.nn.gelu(dense(p["fc1"], x), approximate=True)
+    h = dropout(key, h, rate)
+    return dense(p["fc2"], h)
+
+
+def init_conv1d(c_in: int, c_out: int, kernel: int) -> Params:
+    # Fan-in scaling keeps the proprio CNN's activations O(1) on standardized signals.
+    return {"w": normal((kernel, c_in, c_out), 1.0 / math.sqrt(c_in * kernel)), "b": Init((c_out,))}
+
+
+def conv1d(p: Params, x: jax.Array, stride: int = 1) -> jax.Array:
+    """'SAME'-padded 1-D convolution over time. x [L, C_in] -> [ceil(L / stride), C_out]."""
+    y = jax.lax.conv_general_dilated(
+        x[None],
+        p["w"],
+        window_strides=(stride,),
+        padding="SAME",
+        dimension_numbers=("NWC", "WIO", "NWC"),
+    )
+    return y[0] + p["b"]
+
+
+def init_film(cond_dim: int, feat_dim: int, hidden: int) -> Params:
+    """FiLM generator; the output layer starts at zero so the modulation starts as the identity."""
+    return {"fc1": init_dense(cond_dim, hidden), "fc2": init_dense(hidden, 2 * feat_dim, zero=True)}
+
+
+def film(p: Params, x: jax.Array, cond: jax.Array) -> jax.Array:
+    """x [..., S, F] modulated by cond [..., Cd]: x * (1 + gamma) + beta, gamma/beta [..., 1, F]."""
+    gb = dense(p["fc2"], jax.nn.gelu(dense(p["fc1"], cond), approximate=True))
+    gamma, beta = jnp.split(gb[..., None, :], 2, axis=-1)
+    return x * (1.0 + gamma) + beta

@@ -1,0 +1,241 @@
+"""Training: scheduled sampling, AdamW, a jitted donating train step, an eval step and the loop.
+
+The train step is a pure function of (state, batch, pos_weight); its randomness (the per-sample
+teacher-forcing decisions and dropout) is ``fold_in(key(seed), step)``, so a run resumed from a
+checkpoint continues bit-for-bit given the same data order.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from feelwm_jax import model
+from feelwm_jax.batch import Batch, check_batch
+from feelwm_jax.config import Config, TrainConfig
+from feelwm_jax.losses import total_loss
+
+
+class TrainState(NamedTuple):
+    params: dict  # model parameters
+    opt_state: Any  # optax state of the chain (clip, adamw)
+    step: jax.Array  # [] int32, updates applied so far
+
+
+class NonFiniteLossError(RuntimeError):
+    """Raised by ``train_loop`` when a step produced a NaN/inf loss or gradient."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Schedules and optimizer
+
+
+def teacher_forcing_prob(step, total_steps: int, cfg: TrainConfig) -> jax.Array:
+    """tf_start for the first tf_hold_frac of training, linear to tf_end by tf_decay_end_frac."""
+    frac = jnp.asarray(step, jnp.float32) / max(total_steps, 1)
+    span = max(cfg.tf_decay_end_frac - cfg.tf_hold_frac, 1e-9)
+    ramp = jnp.clip((frac - cfg.tf_hold_frac) / span, 0.0, 1.0)
+    return cfg.tf_start + (cfg.tf_end - cfg.tf_start) * ramp
+
+
+def warmup_steps(cfg: TrainConfig, total_steps: int) -> int:
+    """One warm-up epoch of ``epochs``, in steps."""
+    return max(1, round(total_steps * cfg.warmup_epochs / cfg.epochs))
+
+
+def learning_rate_schedule(cfg: TrainConfig, total_steps: int) -> optax.Schedule:
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=cfg.learning_rate,
+        warmup_steps=warmup_steps(cfg, total_steps),
+        decay_steps=max(total_steps, warmup_steps(cfg, total_steps) + 1),
+        end_value=0.0,
+    )
+
+
+def decay_mask(params) -> Any:
+    """Weight decay on dense/conv kernels (leaves named ``w``) only: not norms, biases, embeddings."""
+
+    def is_kernel(path, _leaf):
+        last = path[-1]
+        return getattr(last, "key", None) == "w"
+
+    return jax.tree_util.tree_map_with_path(is_kernel, params)
+
+
+def make_optimizer(cfg: TrainConfig, total_steps: int) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.grad_clip_norm),
+        optax.adamw(
+            learning_rate_schedule(cfg, total_steps),
+            b1=cfg.adam_b1,
+            b2=cfg.adam_b2,
+            weight_decay=cfg.weight_decay,
+            mask=decay_mask,
+        ),
+    )
+
+
+def init_train_state(key, cfg: Config, optimizer: optax.GradientTransformation) -> TrainState:
+    params = model.init_params(key, cfg.model)
+    return TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32))
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps
+
+
+def batched_forward(params, cfg: Config, batch: Batch, teacher_force: jax.Array, keys) -> model.StepOutput:
+    """vmap of ``model.forward_train`` over the batch; teacher_force [B] bool, keys [B] or None."""
+    fwd = lambda tok, pro, act, tf, k: model.forward_train(params, cfg.model, tok, pro, act, tf, k)
+    return jax.vmap(fwd)(batch.tokens, batch.proprio, batch.actions, teacher_force, keys)
+
+
+def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_steps: int) -> Callable:
+    """Jitted ``train_step(state, batch, pos_weight) -> (state, metrics)``; donates ``state``.
+
+    Non-finite losses or gradients leave the state unchanged and set ``metrics['finite']`` to 0,
+    so the host can stop with the last good parameters intact.
+    """
+    base_key = jax.random.key(cfg.train.seed)
+
+    def train_step(state: TrainState, batch: Batch, pos_weight) -> tuple[TrainState, dict]:
+        check_batch(batch, cfg.model)
+        b = batch.tokens.shape[0]
+        k_tf, k_drop = jax.random.split(jax.random.fold_in(base_key, state.step))
+        tf_prob = teacher_forcing_prob(state.step, total_steps, cfg.train)
+        # ONE teacher-forcing decision per sample, for its whole multi-step rollout.
+        teacher_force = jax.random.bernoulli(k_tf, tf_prob, (b,))
+        keys = jax.random.split(k_drop, b) if cfg.model.dropout > 0 else None
+
+        def loss_fn(params):
+            outputs = batched_forward(params, cfg, batch, teacher_force, keys)
+            return total_loss(outputs, batch, cfg.model, cfg.train, pos_weight)
+
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        new = TrainState(params, opt_state, state.step + 1)
+        new = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
+        metrics = {
+            "loss": loss,
+            **{f"loss_{k}": v for k, v in terms.items()},
+            "grad_norm": grad_norm,
+            "tf_prob": tf_prob,
+            "tf_fraction": jnp.mean(teacher_force.astype(jnp.float32)),
+            "finite": finite.astype(jnp.float32),
+        }
+        return new, metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_eval_step(cfg: Config) -> Callable:
+    """Jitted ``eval_step(params, batch, pos_weight) -> (metrics, outputs)``.
+
+    Evaluates the rollout the planner uses: no dropout, no teacher forcing.
+    """
+
+    def eval_step(params, batch: Batch, pos_weight):
+        check_batch(batch, cfg.model)
+        b = batch.tokens.shape[0]
+        outputs = batched_forward(params, cfg, batch, jnp.zeros((b,), bool), None)
+        loss, terms = total_loss(outputs, batch, cfg.model, cfg.train, pos_weight)
+        return {"loss": loss, **{f"loss_{k}": v for k, v in terms.items()}}, outputs
+
+    return jax.jit(eval_step)
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+
+
+def train_loop(
+    state: TrainState,
+    train_step: Callable,
+    batches: Iterable[Batch],
+    *,
+    num_steps: int,
+    pos_weight: float,
+    log_every: int = 50,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_every: int = 0,
+    config: Config | None = None,
+    checkpoint_extra: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[TrainState, list[dict]]:
+    """Run ``train_step`` until ``state.step == num_steps``, drawing one batch per step.
+
+    ``batches`` must yield the batches for steps state.step, state.step + 1, ... (resume by
+    starting the iterator at the checkpoint's step). Prints steps/s and every loss term every
+    ``log_every`` steps, checkpoints every ``checkpoint_every`` steps and at the end. A non-finite
+    loss raises NonFiniteLossError and leaves the last good checkpoint in place.
+    Returns the final state and the per-step metrics history (host floats).
+    """
+    from feelwm_jax.checkpoint import save_checkpoint
+
+    if checkpoint_dir is not None and config is None:
+        raise ValueError("checkpointing needs the run's config")
+    history: list[dict] = []
+    start = int(state.step)
+    last_ckpt = None
+    t_log, n_log = time.perf_counter(), 0
+    it = iter(batches)
+    pw = jnp.asarray(pos_weight, jnp.float32)
+
+    def save(s: TrainState) -> Path:
+        return save_checkpoint(checkpoint_dir, s, config, extra=checkpoint_extra)
+
+    for step_i in range(start, num_steps):
+        try:
+            batch = next(it)
+        except StopIteration:
+            log(f"batch source ended at step {step_i}")
+            break
+        state, metrics = train_step(state, batch, pw)
+        m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        m["step"] = step_i + 1
+        history.append(m)
+        n_log += 1
+        if not m["finite"]:
+            where = f"; last good checkpoint: {last_ckpt}" if last_ckpt else ""
+            raise NonFiniteLossError(
+                f"non-finite loss or gradient at step {step_i + 1} (loss={m['loss']}, "
+                f"grad_norm={m['grad_norm']}); training stopped, parameters before the step kept{where}"
+            )
+        done = step_i + 1 == num_steps
+        if log_every and ((step_i + 1) % log_every == 0 or done or step_i == start):
+            dt = time.perf_counter() - t_log
+            terms = "  ".join(f"{k[5:]} {m[k]:.4f}" for k in m if k.startswith("loss_"))
+            log(
+                f"step {step_i + 1:>6}/{num_steps}  {n_log / max(dt, 1e-9):7.1f} steps/s  "
+                f"loss {m['loss']:.4f}  {terms}  tf {m['tf_prob']:.2f}  |g| {m['grad_norm']:.3f}"
+            )
+            t_log, n_log = time.perf_counter(), 0
+        if checkpoint_dir is not None and (
+            done or (checkpoint_every and (step_i + 1) % checkpoint_every == 0)
+        ):
+            last_ckpt = save(state)
+    return state, history
+
+
+def summarize(history: list[dict], last: int = 10) -> dict[str, float]:
+    """Mean of each metric over the last ``last`` steps (NaN-free by construction of the loop)."""
+    if not history:
+        return {}
+    tail = history[-last:]
+    return {k: float(np.mean([h[k] for h in tail])) for k in tail[0] if k != "step"}
+
+
+def steps_for_epochs(cfg: TrainConfig, samples_per_epoch: int) -> int:
+    return max(1, math.ceil(samples_per_epoch / cfg.batch_size) * cfg.epochs)
