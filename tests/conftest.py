@@ -9,7 +9,7 @@ from feelwm_jax import config, model, train
 from feelwm_jax.synthetic import SyntheticSource
 
 # Steps of the shared tiny training run; one compiled train_step serves every test using it.
-TOTAL_STEPS = 40
+TOTAL_STEPS = 200
 
 
 @pytest.fixture(scope="session")

@@ -125,8 +125,8 @@ def load_config(path: str | Path) -> Config:
     return Config.from_dict(read_meta(path)["config"])
 
 
-def _check_config(path: Path, stored: Any, expected: Any, what: str) -> None:
-    diff = config_diff(stored, expected)
+def _check_config(path: Path, stored: Any, expected: Any, what: str, prefix: str = "") -> None:
+    diff = config_diff(stored, expected, prefix)
     if diff:
         raise ValueError(
             f"checkpoint {path} was written with a different {what} (checkpoint != requested):\n  "
@@ -156,7 +156,7 @@ def load_params(path: str | Path, model_config: ModelConfig | None = None) -> tu
     path = Path(path)
     stored = load_config(path).model
     if model_config is not None:
-        _check_config(path, stored, model_config, "model config")
+        _check_config(path, stored, model_config, "model config", prefix="model.")
     template = jax.eval_shape(lambda: model.init_params(jax.random.key(0), stored))
     arrays = load_file(str(path / "state.safetensors"))
     flat = {k[len("params/") :]: v for k, v in arrays.items() if k.startswith("params/")}

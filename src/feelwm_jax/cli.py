@@ -116,7 +116,7 @@ def cmd_train(args) -> int:
         "initial_terms": {k: v for k, v in initial.items() if k.startswith("loss_")},
         "eval": "autoregressive rollout on held-out batches, no dropout",
         "train_loss_last": train.summarize(history).get("loss"),
-        "steps_per_s": (len(history) / elapsed) if history else None,
+        "steps_per_s_incl_compile": (len(history) / elapsed) if history else None,
         "checkpoint": str(checkpoint.latest_checkpoint(ckpt_dir)),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

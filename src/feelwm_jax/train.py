@@ -123,7 +123,7 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         new = TrainState(params, opt_state, state.step + 1)
         new = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
@@ -217,8 +217,9 @@ def train_loop(
         if log_every and ((step_i + 1) % log_every == 0 or done or step_i == start):
             dt = time.perf_counter() - t_log
             terms = "  ".join(f"{k[5:]} {m[k]:.4f}" for k in m if k.startswith("loss_"))
+            rate = f"compiled+ran in {dt:.1f} s" if step_i == start else f"{n_log / max(dt, 1e-9):7.1f} steps/s"
             log(
-                f"step {step_i + 1:>6}/{num_steps}  {n_log / max(dt, 1e-9):7.1f} steps/s  "
+                f"step {step_i + 1:>6}/{num_steps}  {rate}  "
                 f"loss {m['loss']:.4f}  {terms}  tf {m['tf_prob']:.2f}  |g| {m['grad_norm']:.3f}"
             )
             t_log, n_log = time.perf_counter(), 0

@@ -1,0 +1,124 @@
+"""The objective on hand-computed inputs."""
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from feelwm_jax import config, losses
+from feelwm_jax.batch import Batch
+from feelwm_jax.model import StepOutput
+
+
+def test_visual_loss_hand_computed():
+    # One step, two patches, E = 2. Patch 0: pred (1, 0) vs target (0, 1): se = 1, cos = 0.
+    # Patch 1: pred (2, 0) vs target (1, 0): se = 0.5, cos = 1.
+    pred = jnp.array([[[[1.0, 0.0], [2.0, 0.0]]]])
+    target = jnp.array([[[[0.0, 1.0], [1.0, 0.0]]]])
+    got = losses.visual_loss(pred, target, jnp.ones((1, 1)), cosine_weight=0.1)
+    want = ((1.0 + 0.1 * 1.0) + (0.5 + 0.1 * 0.0)) / 2
+    assert float(got) == pytest.approx(want, rel=1e-6)
+
+
+def test_visual_loss_masks_invalid_steps():
+    pred = jnp.stack([jnp.zeros((1, 2)), 10 * jnp.ones((1, 2))])[None]  # [1, 2, 1, 2]
+    target = jnp.zeros_like(pred)
+    mask = jnp.array([[1.0, 0.0]])
+    # Step 0: se 0, cos of the zero vector guarded to 0 -> 0.1 * 1; step 1 is masked out.
+    assert float(losses.visual_loss(pred, target, mask, 0.1)) == pytest.approx(0.1)
+
+
+def test_proprio_loss_channel_weights():
+    pred = jnp.array([[[1.0, 2.0]], [[0.0, 0.0]]])  # [B=2, H=1, P=2]
+    target = jnp.zeros_like(pred)
+    got = losses.proprio_loss(pred, target, jnp.ones((2, 1)), jnp.array([3.0, 1.0]))
+    # Sample 0: (3*1 + 1*4) / 4 = 1.75; sample 1: 0. Mean 0.875.
+    assert float(got) == pytest.approx(0.875)
+
+
+def test_failure_loss_class_weighting():
+    logits = jnp.array([[0.0, 2.0, -1.0]])
+    labels = jnp.array([[1.0, 0.0, 1.0]])
+    pw = 4.0
+    want = (
+        pw * -math.log(0.5)  # positive, p = 0.5
+        + -math.log(1 - 1 / (1 + math.exp(-2.0)))  # negative, p = sigmoid(2)
+        + pw * -math.log(1 / (1 + math.exp(1.0)))  # positive, p = sigmoid(-1)
+    ) / 3
+    got = losses.failure_loss(logits, labels, jnp.ones((1, 3)), pw)
+    assert float(got) == pytest.approx(want, rel=1e-6)
+    # Weight 1 is plain BCE; the weight scales only the positive terms.
+    plain = losses.failure_loss(logits, labels, jnp.ones((1, 3)), 1.0)
+    neg_only = -math.log(1 - 1 / (1 + math.exp(-2.0))) / 3
+    assert float(got - plain) == pytest.approx((pw - 1) * (float(plain) - neg_only), rel=1e-5)
+
+
+def test_pos_weight_from_label_frequency():
+    assert losses.pos_weight_from_frequency(0.2) == pytest.approx(4.0)
+    assert losses.pos_weight_from_frequency(0.5) == pytest.approx(1.0)
+    assert losses.pos_weight_from_frequency(1e-6) == 100.0  # capped
+    with pytest.raises(ValueError):
+        losses.pos_weight_from_frequency(1.5)
+
+
+def _batch_and_outputs(cfg, dt):
+    rng = np.random.default_rng(0)
+    t, h, b = cfg.context_frames, cfg.horizon, 2
+    actions = np.zeros((b, t + h - 1, 4), np.float32)
+    actions[..., 3] = dt
+    batch = Batch(
+        tokens=jnp.asarray(rng.normal(size=(b, t + h, cfg.num_tokens, cfg.token_dim)), jnp.float32),
+        proprio=jnp.zeros((b, t + h, cfg.proprio_window, cfg.proprio_channels)),
+        actions=jnp.asarray(actions),
+        targets=jnp.asarray(rng.normal(size=(b, h, cfg.num_targets)), jnp.float32),
+        labels=jnp.asarray(rng.random((b, h)) < 0.3, jnp.float32),
+        valid=jnp.ones((b, h)),
+    )
+    out = StepOutput(
+        tokens=jnp.asarray(rng.normal(size=(b, h, cfg.num_tokens, cfg.token_dim)), jnp.float32),
+        proprio=jnp.asarray(rng.normal(size=(b, h, cfg.num_targets)), jnp.float32),
+        risk_logit=jnp.asarray(rng.normal(size=(b, h)), jnp.float32),
+    )
+    return batch, out
+
+
+@pytest.mark.parametrize("dt,n_within", [(0.1, 8), (0.2, 5), (0.5, 2), (1.0, 1)])
+def test_physical_mask_keeps_steps_within_h_p(dt, n_within):
+    cfg = config.tiny().model
+    batch, _ = _batch_and_outputs(cfg, dt)
+    mask = np.asarray(losses.physical_mask(batch, cfg, 1.0))
+    assert mask.shape == (2, cfg.horizon)
+    np.testing.assert_array_equal(mask[0], [1.0] * n_within + [0.0] * (cfg.horizon - n_within))
+
+
+@pytest.mark.parametrize("dt", [0.2, 0.5, 1.0])
+def test_targets_beyond_h_p_do_not_change_the_loss(dt):
+    cfg = config.tiny()
+    batch, out = _batch_and_outputs(cfg.model, dt)
+    base, terms = losses.total_loss(out, batch, cfg.model, cfg.train, 3.0)
+    n_within = int(round(1.0 / dt))
+    changed = batch._replace(
+        targets=batch.targets.at[:, n_within:].add(100.0),
+        labels=batch.labels.at[:, n_within:].set(1.0 - batch.labels[:, n_within:]),
+    )
+    again, _ = losses.total_loss(out, changed, cfg.model, cfg.train, 3.0)
+    assert float(again) == float(base)
+    # ...while a change within H_p does change it (so this test can fail).
+    inside = batch._replace(targets=batch.targets.at[:, 0].add(1.0))
+    assert float(losses.total_loss(out, inside, cfg.model, cfg.train, 3.0)[0]) != float(base)
+    # The visual loss still applies at every step.
+    far = batch._replace(tokens=batch.tokens.at[:, -1].add(1.0))
+    assert float(losses.total_loss(out, far, cfg.model, cfg.train, 3.0)[1]["vis"]) != float(terms["vis"])
+
+
+def test_total_loss_combines_terms_with_paper_weights():
+    cfg = config.tiny()
+    batch, out = _batch_and_outputs(cfg.model, 0.1)
+    loss, terms = losses.total_loss(out, batch, cfg.model, cfg.train, 2.0)
+    assert set(terms) == {"vis", "prop", "fail"}
+    assert float(loss) == pytest.approx(float(terms["vis"] + 0.5 * terms["prop"] + 1.0 * terms["fail"]), rel=1e-6)
+    visual = dataclasses.replace(cfg.model, proprio_input=False, physical_heads=False)
+    loss_v, terms_v = losses.total_loss(out._replace(proprio=None, risk_logit=None), batch, visual, cfg.train, 2.0)
+    assert set(terms_v) == {"vis"} and float(loss_v) == float(terms["vis"])

@@ -1,0 +1,139 @@
+"""Training: schedules, optimizer masks, the jitted step, overfitting, NaN handling, and the
+paper's claim in miniature (proprio input raises failure AUC on the synthetic source)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from feelwm_jax import config, train
+from feelwm_jax.checkpoint import list_checkpoints
+from feelwm_jax.losses import pos_weight_from_frequency
+from feelwm_jax.metrics import roc_auc
+from feelwm_jax.synthetic import SyntheticSource
+
+
+@pytest.mark.parametrize("frac,want", [(0.0, 1.0), (0.25, 1.0), (0.5, 0.75), (0.75, 0.5), (1.0, 0.5)])
+def test_teacher_forcing_schedule(frac, want):
+    cfg = config.paper().train
+    assert float(train.teacher_forcing_prob(frac * 1000, 1000, cfg)) == pytest.approx(want)
+
+
+def test_teacher_forcing_schedule_shape():
+    cfg = config.paper().train
+    p = np.asarray([train.teacher_forcing_prob(s, 100, cfg) for s in range(101)])
+    assert np.all(p[:26] == 1.0) and np.all(p[75:] == 0.5) and np.all(np.diff(p) <= 0)
+
+
+def test_learning_rate_warmup_then_cosine():
+    cfg = config.paper().train
+    lr = train.learning_rate_schedule(cfg, 2000)
+    assert train.warmup_steps(cfg, 2000) == 100  # one of 20 epochs
+    assert float(lr(0)) == 0.0
+    assert float(lr(100)) == pytest.approx(6e-4)
+    assert float(lr(50)) == pytest.approx(3e-4)
+    assert float(lr(1050)) == pytest.approx(3e-4, rel=1e-2)  # half-way through the cosine
+    assert float(lr(2000)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_weight_decay_only_on_kernels(tiny_params):
+    mask = train.decay_mask(tiny_params["full"])
+    assert mask["in_proj"]["w"] and mask["blocks"]["attn"]["q"]["w"] and mask["proprio_enc"]["conv0"]["w"]
+    assert not mask["in_proj"]["b"] and not mask["final_norm"]["scale"] and not mask["final_norm"]["bias"]
+    assert not mask["emb_spatial"] and not mask["emb_temporal"]
+
+
+def test_weight_decay_applied_by_the_optimizer(tiny_cfg, tiny_params):
+    """With zero gradients only decayed leaves move."""
+    cfg = dataclasses.replace(tiny_cfg.train, grad_clip_norm=1e9)
+    opt = train.make_optimizer(cfg, 100)
+    params = tiny_params["full"]
+    state = opt.init(params)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+    update = jax.jit(opt.update)
+    for _ in range(10):  # past the warm-up, so the learning rate is non-zero
+        updates, state = update(zeros, state, params)
+    assert float(jnp.abs(updates["in_proj"]["w"]).max()) > 0
+    assert float(jnp.abs(updates["final_norm"]["scale"]).max()) == 0.0
+    assert float(jnp.abs(updates["emb_spatial"]).max()) == 0.0
+
+
+def test_train_step_donates_and_does_not_recompile(tiny_train):
+    state = tiny_train.fresh_state()
+    old_leaf = state.params["in_proj"]["w"]
+    state, m1 = tiny_train.train_step(state, tiny_train.source.batch(0), jnp.float32(2.0))
+    assert old_leaf.is_deleted()  # the state was donated
+    state, m2 = tiny_train.train_step(state, tiny_train.source.batch(1), jnp.float32(3.0))
+    assert tiny_train.train_step._cache_size() == 1
+    assert int(state.step) == 2
+    assert float(m1["finite"]) == 1.0 and set(m1) >= {"loss", "loss_vis", "loss_prop", "loss_fail", "tf_prob"}
+
+
+def test_tiny_batch_overfits(tiny_train):
+    """A fixed tiny batch: the loss falls at least 10x."""
+    state = tiny_train.fresh_state(seed=1)
+    batch = tiny_train.source.batch(7)
+    first = None
+    for _ in range(200):
+        state, m = tiny_train.train_step(state, batch, jnp.float32(1.0))
+        first = float(m["loss"]) if first is None else first
+    last = float(m["loss"])
+    assert last < first / 10, (first, last)
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_train, tmp_path):
+    state = tiny_train.fresh_state()
+    good = tiny_train.source.batch(0)
+    bad = good._replace(tokens=good.tokens.at[0, 0, 0, 0].set(jnp.nan))
+    batches = iter([good, good, bad, good])
+    with pytest.raises(train.NonFiniteLossError, match="non-finite loss or gradient at step 3"):
+        train.train_loop(
+            state, tiny_train.train_step, batches, num_steps=4, pos_weight=1.0, log_every=0,
+            checkpoint_dir=tmp_path, checkpoint_every=1, config=tiny_train.cfg,
+        )
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step_00000001", "step_00000002"]
+
+
+def test_non_finite_step_leaves_state_unchanged(tiny_train):
+    state = tiny_train.fresh_state()
+    before = jax.tree_util.tree_map(np.asarray, state)
+    good = tiny_train.source.batch(0)
+    bad = good._replace(targets=good.targets.at[0].set(jnp.inf))
+    state, m = tiny_train.train_step(state, bad, jnp.float32(1.0))
+    assert float(m["finite"]) == 0.0
+    for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(state), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def _train_and_auc(variant: str, steps: int = 300, batch_size: int = 16) -> float:
+    base = config.tiny()
+    cfg = dataclasses.replace(
+        base,
+        model=base.model.with_variant(variant),
+        train=dataclasses.replace(base.train, batch_size=batch_size),
+    )
+    src = SyntheticSource(cfg.model, batch_size=batch_size, seed=0)
+    pw = pos_weight_from_frequency(src.positive_fraction)
+    opt = train.make_optimizer(cfg.train, steps)
+    state = train.init_train_state(jax.random.key(0), cfg, opt)
+    state, _ = train.train_loop(
+        state, train.make_train_step(cfg, opt, steps), src.iterate(0), num_steps=steps, pos_weight=pw, log_every=0
+    )
+    eval_step = train.make_eval_step(cfg)
+    labels, scores = [], []
+    for i in range(8):
+        batch = src.batch(i, stream=1)  # held out
+        _, out = eval_step(state.params, batch, pw)
+        labels.append(np.asarray(batch.labels).ravel())
+        scores.append(np.asarray(out.risk_logit).ravel())
+    return roc_auc(np.concatenate(labels), np.concatenate(scores))
+
+
+def test_proprio_input_raises_failure_auc_on_synthetic_source():
+    """The failure cause is visible only through proprioception: Feel-WM must beat w/o-proprio."""
+    full, noprop = _train_and_auc("full"), _train_and_auc("noprop")
+    assert full > 0.85, full
+    assert noprop < 0.65, noprop
+    assert full - noprop > 0.25
