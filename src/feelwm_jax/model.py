@@ -166,6 +166,47 @@ def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None) -> jax.Ar
     return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps).reshape(t, s, d)
 
 
+def embed_frames(
+    params: Params, cfg: ModelConfig, tokens: jax.Array, cond: jax.Array | None, actions: jax.Array,
+    positions: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Per-frame input path: FiLM, input projection, position embeddings (and the resampler).
+
+    tokens [F, N, E], cond [F, Pe] | None, actions [F, 4], positions [F] window slots
+    -> (x_in [F, N, D] the projected grid, x [F, S, D] what enters the transformer).
+    Each frame is embedded independently of the others: frames shared by many rollouts are
+    embedded once (see ``candidates``).
+    """
+    # FiLM: each frame's tokens are modulated by its step's action and its proprio state.
+    c = actions if cond is None else jnp.concatenate([actions, cond], axis=-1)
+    x = nn.film(params["film"], tokens, c)  # [F, N, E]
+    temporal = params["emb_temporal"][positions][:, None]  # [F, 1, D]
+    x_in = nn.dense(params["in_proj"], x) + params["emb_spatial"][None] + temporal
+    if not cfg.resampler_latents:
+        return x_in, x_in
+    rp = params["resampler"]
+    lat = jnp.broadcast_to(rp["emb_latents"], (x_in.shape[0],) + rp["emb_latents"].shape)
+    lat = jax.vmap(lambda q, kv: _cross_block(rp["compress"], q, kv, cfg))(lat, x_in)
+    return x_in, lat + temporal
+
+
+def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array) -> StepOutput:
+    """Heads on the current frame's representation h [S, D] (x_in_last [N, D] for the resampler)."""
+    if cfg.resampler_latents:
+        h = _cross_block(params["resampler"]["restore"], x_in_last, h, cfg)  # back to the N-token grid
+    eps = cfg.layer_norm_eps
+    hv = params["head_visual"]
+    next_tokens = nn.dense(hv["out"], nn.layernorm(hv["norm"], h, eps))
+    if not cfg.physical_heads:
+        return StepOutput(next_tokens, None, None)
+    # What the robot will undergo is a property of the whole view: pool across patches first.
+    pooled = jnp.mean(h, axis=0)
+    hp, hr = params["head_proprio"], params["head_risk"]
+    proprio = nn.mlp(hp["mlp"], nn.layernorm(hp["norm"], pooled, eps))
+    risk = nn.mlp(hr["mlp"], nn.layernorm(hr["norm"], pooled, eps))[0]
+    return StepOutput(next_tokens, proprio, risk)
+
+
 def step(
     params: Params,
     cfg: ModelConfig,
@@ -181,29 +222,9 @@ def step(
     actions [T, 4], actions[i] the pose change from window frame i to the frame after it.
     ``key`` enables dropout (training); None is evaluation.
     """
-    # FiLM: each frame's tokens are modulated by its step's action and its proprio state.
-    c = actions if cond is None else jnp.concatenate([actions, cond], axis=-1)
-    x = nn.film(params["film"], tokens, c)  # [T, N, E]
-    x = nn.dense(params["in_proj"], x) + params["emb_spatial"][None] + params["emb_temporal"][:, None]
-    if cfg.resampler_latents:
-        rp = params["resampler"]
-        lat = jnp.broadcast_to(rp["emb_latents"], (x.shape[0],) + rp["emb_latents"].shape)
-        lat = jax.vmap(lambda q, kv: _cross_block(rp["compress"], q, kv, cfg))(lat, x)
-        h = dynamics(params, cfg, lat + params["emb_temporal"][:, None], key)[-1]  # [M, D]
-        h = _cross_block(rp["restore"], x[-1], h, cfg)  # back to the N-token grid [N, D]
-    else:
-        h = dynamics(params, cfg, x, key)[-1]  # [N, D], the current frame's representation
-    eps = cfg.layer_norm_eps
-    hv = params["head_visual"]
-    next_tokens = nn.dense(hv["out"], nn.layernorm(hv["norm"], h, eps))
-    if not cfg.physical_heads:
-        return StepOutput(next_tokens, None, None)
-    # What the robot will undergo is a property of the whole view: pool across patches first.
-    pooled = jnp.mean(h, axis=0)
-    hp, hr = params["head_proprio"], params["head_risk"]
-    proprio = nn.mlp(hp["mlp"], nn.layernorm(hp["norm"], pooled, eps))
-    risk = nn.mlp(hr["mlp"], nn.layernorm(hr["norm"], pooled, eps))[0]
-    return StepOutput(next_tokens, proprio, risk)
+    x_in, x = embed_frames(params, cfg, tokens, cond, actions, jnp.arange(tokens.shape[0]))
+    h = dynamics(params, cfg, x, key)[-1]  # [S, D], the current frame's representation
+    return readout(params, cfg, h, x_in[-1])
 
 
 def feedback(params: Params, proprio: jax.Array) -> jax.Array:

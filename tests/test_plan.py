@@ -1,0 +1,219 @@
+"""CEM planner on an analytic toy world model with known answers, and on the real model."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from feelwm_jax import candidates, config, model, plan
+
+# Toy world: the pose (x, y, psi) integrates the body-frame pose changes; every patch token is an
+# RBF code of the (x, y) position, so cosine similarity to the goal's tokens peaks at the goal.
+CENTERS = jnp.stack(jnp.meshgrid(jnp.linspace(-1, 4, 11), jnp.linspace(-2.5, 2.5, 11)), -1).reshape(-1, 2)
+HAZARD, RADIUS = jnp.array([1.25, 0.0]), 0.45
+SUBSTEPS = 8
+
+
+def tokens_at(xy):
+    code = jnp.exp(-jnp.sum((xy[..., None, :] - CENTERS) ** 2, -1) / (2 * 0.5**2))  # [..., E]
+    return jnp.stack([code, code], axis=-2)  # N = 2 identical patches
+
+
+def poses(start, actions):
+    """Dense trajectory [H * SUBSTEPS, 2] of one candidate (actions [H, 4])."""
+
+    def one(pose, a):
+        def sub(p, _):
+            x, y, psi = p
+            dx, dy, dpsi = a[0] / SUBSTEPS, a[1] / SUBSTEPS, a[2] / SUBSTEPS
+            p = jnp.stack([x + dx * jnp.cos(psi) - dy * jnp.sin(psi), y + dx * jnp.sin(psi) + dy * jnp.cos(psi),
+                           psi + dpsi])
+            return p, p[:2]
+
+        return jax.lax.scan(sub, pose, None, length=SUBSTEPS)
+
+    _, xy = jax.lax.scan(one, start, actions)
+    return xy.reshape(-1, 2)
+
+
+def toy_rollout(start, actions, risk_scale=1.0, risk_offset=0.0):
+    xy = jax.vmap(lambda a: poses(start, a))(actions)  # [K, H*S, 2]
+    inside = jax.nn.sigmoid(20.0 * (RADIUS - jnp.linalg.norm(xy - HAZARD, axis=-1)))
+    risk = inside.reshape(actions.shape[0], actions.shape[1], SUBSTEPS).max(-1)  # [K, H]
+    return plan.Rollout(tokens_at(xy[:, -1]), risk_scale * risk + risk_offset)
+
+
+START = jnp.zeros(3)
+GOAL_XY = jnp.array([2.5, 0.0])
+CFG = plan.PlannerConfig(num_candidates=256, iterations=6)
+
+
+@pytest.fixture(scope="module")
+def toy_planner():
+    return jax.jit(lambda key, lam: plan.plan(toy_rollout, START, tokens_at(GOAL_XY), key, lam, CFG))
+
+
+def _trajectory(p):
+    return np.asarray(poses(START, p.actions))
+
+
+def test_cem_reaches_the_goal(toy_planner):
+    p = toy_planner(jax.random.key(0), 0.0)
+    assert np.linalg.norm(_trajectory(p)[-1] - np.asarray(GOAL_XY)) < 0.3
+    assert p.actions.shape == (8, 4) and np.allclose(p.actions[:, 3], CFG.step_durations_s)
+    assert p.elite_mean.shape == (6, 8, 3) and p.elite_scores.shape == (6, CFG.num_elites)
+    # Later iterations find better elites.
+    assert float(p.elite_goal_similarity[-1, 0]) >= float(p.elite_goal_similarity[0, 0])
+
+
+def test_risk_term_steers_around_the_hazard(toy_planner):
+    dist = lambda p: np.min(np.linalg.norm(_trajectory(p) - np.asarray(HAZARD), axis=-1))
+    straight = toy_planner(jax.random.key(1), 0.0)
+    careful = toy_planner(jax.random.key(1), 1.0)
+    assert dist(straight) < 0.2, "goal-only planning should drive the straight line through the hazard"
+    assert dist(careful) > RADIUS, "lambda_fail = 1 should avoid the hazard"
+    assert float(careful.elite_risk[-1].mean()) < float(straight.elite_risk[-1].mean())
+    assert np.linalg.norm(_trajectory(careful)[-1] - np.asarray(GOAL_XY)) < 0.6
+
+
+def test_affine_change_of_risk_leaves_the_plan_unchanged():
+    go = lambda fn: plan.plan(fn, START, tokens_at(GOAL_XY), jax.random.key(2), 1.0, CFG)
+    base = jax.jit(lambda: go(toy_rollout))()
+    scaled = jax.jit(lambda: go(lambda s, a: toy_rollout(s, a, risk_scale=7.0, risk_offset=-3.0)))()
+    np.testing.assert_allclose(base.actions, scaled.actions, atol=1e-5)
+
+
+def test_affine_change_of_either_term_leaves_scores_unchanged():
+    rng = np.random.default_rng(0)
+    s_goal, r_fail = jnp.asarray(rng.normal(size=64)), jnp.asarray(rng.random(64))
+    base = plan.combine(s_goal, r_fail, 0.7)
+    np.testing.assert_allclose(plan.combine(3.0 * s_goal + 5.0, r_fail, 0.7), base, atol=1e-5)
+    np.testing.assert_allclose(plan.combine(s_goal, 0.1 * r_fail - 2.0, 0.7), base, atol=1e-4)
+    assert not np.allclose(plan.combine(s_goal, r_fail**2, 0.7), base)  # a non-affine change matters
+    np.testing.assert_array_equal(plan.standardize(jnp.ones(5)), np.zeros(5))  # zero std guarded
+
+
+def test_std_floor_holds():
+    cfg = dataclasses.replace(CFG, min_std=(0.15, 0.03, 0.15))
+    p = jax.jit(lambda: plan.plan(toy_rollout, START, tokens_at(GOAL_XY), jax.random.key(3), 0.0, cfg))()
+    floor = np.asarray(cfg.min_std)
+    assert np.all(np.asarray(p.elite_std) >= floor - 1e-7)
+    assert np.any(np.isclose(np.asarray(p.elite_std), floor))  # the floor is active somewhere
+
+
+def test_deterministic_given_key_and_lambda_does_not_recompile(toy_planner):
+    a, b = toy_planner(jax.random.key(4), 1.0), toy_planner(jax.random.key(4), 1.0)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    c = toy_planner(jax.random.key(5), 1.0)
+    assert not np.array_equal(a.actions, c.actions)
+    toy_planner(jax.random.key(4), 0.25)
+    toy_planner(jax.random.key(4), 3.0)
+    assert toy_planner._cache_size() == 1
+
+
+def test_vmap_over_environments_equals_separate_calls():
+    cfg = plan.PlannerConfig(num_candidates=32, iterations=2)
+    starts = jnp.array([[0.0, 0.0, 0.0], [0.5, -0.5, 0.3], [-0.5, 1.0, -0.2]])
+    goals = tokens_at(jnp.array([[2.5, 0.0], [2.0, 1.0], [1.0, -1.0]]))
+    keys = jax.random.split(jax.random.key(6), 3)
+    one = jax.jit(lambda s, g, k: plan.plan(toy_rollout, s, g, k, 1.0, cfg))
+    batched = jax.jit(jax.vmap(lambda s, g, k: plan.plan(toy_rollout, s, g, k, 1.0, cfg)))(starts, goals, keys)
+    for i in range(3):
+        single = one(starts[i], goals[i], keys[i])
+        np.testing.assert_allclose(batched.actions[i], single.actions, atol=1e-6)
+        np.testing.assert_allclose(batched.elite_std[i], single.elite_std, atol=1e-6)
+
+
+def test_warm_start_shifts_by_elapsed_time():
+    cfg = plan.PlannerConfig()
+    rates = jnp.arange(8.0)[:, None] * jnp.ones((1, 3))
+    # Old steps end at 0.1 .. 0.4, 0.9, 1.4, 2.4, 3.4 s; new midpoints are 0.05 .. 0.35, 0.65, 1.15, 1.9, 2.9 s.
+    shifted = np.asarray(plan.shift_plan(rates, cfg, elapsed_s=0.4))[:, 0]
+    np.testing.assert_allclose(shifted, [4, 4, 4, 4, 5, 6, 6, 7])
+    shifted = np.asarray(plan.shift_plan(rates, cfg, elapsed_s=1.0))[:, 0]
+    np.testing.assert_allclose(shifted, [5, 5, 5, 5, 6, 6, 7, 0.5])  # past the horizon: prior mean
+    np.testing.assert_allclose(plan.shift_plan(rates, cfg, 0.0), rates)
+
+
+def test_bad_input_is_refused():
+    with pytest.raises(ValueError, match="num_candidates must be positive"):
+        plan.PlannerConfig(num_candidates=0)
+    with pytest.raises(ValueError, match="elite count is zero"):
+        plan.PlannerConfig(num_candidates=4, elite_fraction=0.1)
+    with pytest.raises(ValueError, match=r"goal tokens must match the predicted tokens \[N, E\]"):
+        plan.plan(toy_rollout, START, jnp.zeros((3, 121)), jax.random.key(0), 1.0, CFG)
+    with pytest.raises(ValueError, match=r"goal tokens must be \[N, E\]"):
+        plan.plan(toy_rollout, START, jnp.zeros((121,)), jax.random.key(0), 1.0, CFG)
+
+
+def test_nan_candidates_rank_last():
+    """Candidates driving backwards return NaN tokens: the plan must still drive forward."""
+
+    def broken(start, actions):
+        out = toy_rollout(start, actions)
+        bad = (actions[:, 0, 0] < 0.0)[:, None, None]
+        return out._replace(final_tokens=jnp.where(bad, jnp.nan, out.final_tokens))
+
+    cfg = dataclasses.replace(CFG, prior_mean=(0.0, 0.0, 0.0), iterations=3)
+    p = jax.jit(lambda: plan.plan(broken, START, tokens_at(GOAL_XY), jax.random.key(7), 0.0, cfg))()
+    assert float(p.nan_fraction[0]) > 0.2
+    assert np.all(np.isfinite(np.asarray(p.actions)))
+    assert np.all(np.isfinite(np.asarray(p.elite_scores)))
+    assert float(p.actions[0, 0]) > 0.0
+
+
+# ---- the real world model ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", ["visual", "noprop", "full"])
+def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant):
+    cfg = tiny_cfg.model.with_variant(variant)
+    params = dict(tiny_params[variant])
+    params["film"] = {**params["film"], "fc2": {**params["film"]["fc2"]}}
+    params["film"]["fc2"]["w"] = 0.1 * jax.random.normal(jax.random.key(9), params["film"]["fc2"]["w"].shape)
+    t, h = cfg.context_frames, cfg.horizon
+    k = jax.random.split(jax.random.key(1), 4)
+    ctx = model.encode_context(params, cfg, jax.random.normal(k[0], (t, cfg.num_tokens, cfg.token_dim)),
+                               jax.random.normal(k[1], (t, cfg.proprio_window, cfg.proprio_channels)))
+    past, acts = jax.random.uniform(k[2], (t - 1, 4)), jax.random.uniform(k[3], (16, h, 4))
+    both = jax.jit(lambda a: (candidates.rollout_candidates_plain(params, cfg, ctx, past, a),
+                              candidates.rollout_candidates(params, cfg, ctx, past, a)))
+    plain, fast = both(acts)
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fast), strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-5)
+
+
+def test_fast_rollout_with_resampler_equals_plain():
+    cfg = dataclasses.replace(config.tiny().model, num_tokens=8, resampler_latents=2)
+    params = jax.jit(model.init_params, static_argnums=1)(jax.random.key(0), cfg)
+    t, h = cfg.context_frames, cfg.horizon
+    k = jax.random.split(jax.random.key(2), 3)
+    ctx = model.encode_context(params, cfg, jax.random.normal(k[0], (t, 8, cfg.token_dim)),
+                               jnp.zeros((t, cfg.proprio_window, cfg.proprio_channels)))
+    past, acts = jax.random.uniform(k[1], (t - 1, 4)), jax.random.uniform(k[2], (4, h, 4))
+    both = jax.jit(lambda a: (candidates.rollout_candidates_plain(params, cfg, ctx, past, a).tokens,
+                              candidates.rollout_candidates(params, cfg, ctx, past, a).tokens))
+    plain, fast = both(acts)
+    np.testing.assert_allclose(plain, fast, atol=2e-5, rtol=1e-5)
+
+
+def test_batched_world_model_planner_runs_and_matches_plain(tiny_cfg, tiny_params):
+    cfg = tiny_cfg.model
+    params = tiny_params["full"]
+    pcfg = plan.PlannerConfig(num_candidates=16, iterations=2)
+    b, t = 3, cfg.context_frames
+    k = jax.random.split(jax.random.key(3), 4)
+    tokens = jax.random.normal(k[0], (b, t, cfg.num_tokens, cfg.token_dim))
+    proprio = jax.random.normal(k[1], (b, t, cfg.proprio_window, cfg.proprio_channels))
+    past = jnp.zeros((b, t - 1, 4))
+    ctx = jax.vmap(lambda a, p, c: plan.model_context(params, cfg, a, p, c))(tokens, proprio, past)
+    goals = jax.random.normal(k[2], (b, cfg.num_tokens, cfg.token_dim))
+    keys = jax.random.split(k[3], b)
+    fast = plan.make_batched_planner(cfg, pcfg, fast=True)(params, ctx, goals, keys, 1.0)
+    plain = plan.make_batched_planner(cfg, pcfg, fast=False)(params, ctx, goals, keys, 1.0)
+    assert fast.actions.shape == (b, 8, 4)
+    np.testing.assert_allclose(fast.actions, plain.actions, atol=1e-4)
+    with pytest.raises(ValueError, match="planner horizon 3 != model horizon 8"):
+        plan.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
