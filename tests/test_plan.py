@@ -217,3 +217,15 @@ def test_batched_world_model_planner_runs_and_matches_plain(tiny_cfg, tiny_param
     np.testing.assert_allclose(fast.actions, plain.actions, atol=1e-4)
     with pytest.raises(ValueError, match="planner horizon 3 != model horizon 8"):
         plan.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
+
+
+def test_flop_counts_by_hand(tiny_cfg):
+    from feelwm_jax.benchmarking import candidate_step_flops
+
+    cfg = tiny_cfg.model  # T=4, N=S=4, E=16, D=32, MLP 128, 2 layers
+    rows = 16
+    layer = 2 * rows * (4 * 32 * 32 + 2 * 32 * 128) + 4 * rows * rows * 32
+    plain = 2 * layer + 2 * 4 * 4 * 16 * 32 + 2 * 4 * 32 * 16
+    assert candidate_step_flops(cfg, fast=False) == plain
+    fast = candidate_step_flops(cfg, fast=True)
+    assert 0.5 * plain < fast < 0.8 * plain

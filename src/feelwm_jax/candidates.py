@@ -49,7 +49,7 @@ def _ln(p, x, cfg):
 
 
 def _kv(p: Params, h: jax.Array, cfg: ModelConfig):
-    return nn.split_heads(p["attn"]["k"], h, cfg.num_heads), nn.split_heads(p["attn"]["v"], h, cfg.num_heads)
+    return nn.key_value_heads(p["attn"]["k"], h, cfg.num_heads), nn.key_value_heads(p["attn"]["v"], h, cfg.num_heads)
 
 
 def _finish(p: Params, x: jax.Array, o: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -77,13 +77,13 @@ def dynamics_shared_prefix(
 
     def keys_values(p, xp, xs):
         hs = jax.vmap(lambda x: _ln(p["norm1"], x, cfg))(xs)
-        ks, vs = jax.vmap(lambda h: _kv(p, h, cfg))(hs)  # [K, h, Q*S, e]
+        ks, vs = jax.vmap(lambda h: _kv(p, h, cfg))(hs)  # [K, Q*S, h, e]
         if xp is None:
             return hs, None, ks, vs
         hp = _ln(p["norm1"], xp, cfg)
-        kp, vp = _kv(p, hp, cfg)  # [h, P*S, e], computed once
+        kp, vp = _kv(p, hp, cfg)  # [P*S, h, e], computed once
         bcast = lambda a: jnp.broadcast_to(a, (k_cand,) + a.shape)
-        return hs, hp, jnp.concatenate([bcast(kp), ks], axis=2), jnp.concatenate([bcast(vp), vs], axis=2)
+        return hs, hp, jnp.concatenate([bcast(kp), ks], axis=1), jnp.concatenate([bcast(vp), vs], axis=1)
 
     def layer(carry, p):
         xp, xs = carry
@@ -93,7 +93,7 @@ def dynamics_shared_prefix(
         xs = jax.vmap(lambda x, o: _finish(p, x, o, cfg))(xs, o)
         if xp is not None:
             qp = nn.split_heads(p["attn"]["q"], hp, cfg.num_heads)
-            kp, vp = k_all[0, :, : p_frames * s], v_all[0, :, : p_frames * s]
+            kp, vp = k_all[0, : p_frames * s], v_all[0, : p_frames * s]
             xp = _finish(p, xp, nn.attend(qp, kp, vp, mask_prefix), cfg)
         return (xp, xs), None
 
@@ -169,23 +169,3 @@ def rollout_candidates(
     if h <= t - 1:
         return stacked
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], axis=1), stacked, tail)
-
-
-def candidate_step_flops(cfg: ModelConfig, fast: bool) -> float:
-    """Matmul FLOPs per candidate step, averaged over the H steps, of the plain or the fast path
-    (shared-prefix work is per environment, not per candidate, and left out)."""
-    t, n, e, d, s = cfg.context_frames, cfg.num_tokens, cfg.token_dim, cfg.width, cfg.tokens_per_frame
-    hm = cfg.mlp_hidden
-    total = 0.0
-    for j in range(cfg.horizon):
-        p = max(t - 1 - j, 0) if fast else 0
-        q = t - p
-        rows, keys = q * s, t * s
-        full_layer = 2 * rows * (4 * d * d + 2 * d * hm) + 2 * 2 * rows * keys * d
-        if fast:
-            last = 2 * rows * 2 * d * d + 2 * s * (2 * d * d + 2 * d * hm) + 2 * 2 * s * keys * d
-            total += (cfg.depth - 1) * full_layer + last
-        else:
-            total += cfg.depth * full_layer
-        total += 2 * q * n * e * d + 2 * n * d * e  # input projection of the frames run, visual head
-    return total / cfg.horizon

@@ -139,9 +139,16 @@ def cmd_config(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from feelwm_jax.benchmarking import bench_train_step
+    from feelwm_jax import benchmarking
 
-    result = bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters)
+    if args.bench == "train-step":
+        result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters)
+    else:
+        result = benchmarking.bench_planner(
+            args.preset, candidates=args.candidates, iterations=args.iterations, envs=args.envs, reps=args.reps,
+            with_torch=not args.no_torch, scaling_budget_s=args.scaling_budget_s,
+            scaling_candidates=tuple(args.scaling_candidates), scaling_envs=tuple(args.scaling_envs),
+        )
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
 
@@ -180,6 +187,19 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--iters", type=int, default=5, help="timed steady-state steps")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench)
+    bp = bsub.add_parser("planner", help="CEM replanning speed vs a PyTorch reference, and scaling")
+    bp.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    bp.add_argument("--candidates", type=int, default=64)
+    bp.add_argument("--iterations", type=int, default=2)
+    bp.add_argument("--envs", type=int, default=1)
+    bp.add_argument("--reps", type=int, default=5, help="timed replans per measurement")
+    bp.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
+    bp.add_argument("--scaling-candidates", type=int, nargs="*", default=[16, 64, 256])
+    bp.add_argument("--scaling-envs", type=int, nargs="*", default=[1, 16, 64])
+    bp.add_argument("--scaling-budget-s", type=float, default=60.0,
+                    help="skip scaling entries estimated to take longer than this")
+    bp.add_argument("--json", action="store_true", help="one-line JSON")
+    bp.set_defaults(func=cmd_bench)
     return parser
 
 

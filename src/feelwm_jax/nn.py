@@ -120,9 +120,15 @@ def attention(
     Unbatched: vmap it for batches. Dropout (``key``) applies to the attention probabilities.
     """
     q = split_heads(p["q"], x_q, num_heads)
-    k = split_heads(p["k"], x_kv, num_heads)
-    v = split_heads(p["v"], x_kv, num_heads)
+    k = key_value_heads(p["k"], x_kv, num_heads)
+    v = key_value_heads(p["v"], x_kv, num_heads)
     return merge_heads(p["o"], attend(q, k, v, mask, key=key, rate=rate))
+
+
+def key_value_heads(p: Params, x: jax.Array, num_heads: int) -> jax.Array:
+    """Keys/values stay token-major: x [L, Din] -> [L, h, e] (a free reshape of the dense output)."""
+    y = dense(p, x)
+    return y.reshape(y.shape[0], num_heads, y.shape[1] // num_heads)
 
 
 def split_heads(p: Params, x: jax.Array, num_heads: int) -> jax.Array:
@@ -145,21 +151,21 @@ def merge_heads(p: Params, o: jax.Array) -> jax.Array:
 
 
 def attend(q, k, v, mask: jax.Array | None, *, key=None, rate: float = 0.0) -> jax.Array:
-    """Scaled dot-product attention, head-major: q [h, Q, e], k/v [h, K, e] -> [h, Q, e].
+    """Scaled dot-product attention: q [h, Q, e] head-major, k/v [K, h, e] token-major -> [h, Q, e].
 
     Softmax normalisation is applied after the value contraction (same result, fewer divides);
     masked entries get exactly zero weight and exactly zero gradient.
     """
-    logits = jnp.einsum("hqe,hke->hqk", q * (1.0 / math.sqrt(q.shape[-1])), k)
+    logits = jnp.einsum("hqe,khe->hqk", q * (1.0 / math.sqrt(q.shape[-1])), k)
     if mask is not None:
-        if mask.shape != (q.shape[1], k.shape[1]):
-            raise ValueError(f"mask shape {mask.shape} != expected {(q.shape[1], k.shape[1])}")
+        if mask.shape != (q.shape[1], k.shape[0]):
+            raise ValueError(f"mask shape {mask.shape} != expected {(q.shape[1], k.shape[0])}")
         logits = logits + jnp.where(mask, 0.0, _MASKED)
     logits = logits - jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
     weights = jnp.exp(logits)
     total = jnp.sum(weights, axis=-1, keepdims=True)
     weights = dropout(key, weights, rate)  # dropout(p) = dropout(weights) / total
-    return jnp.einsum("hqk,hke->hqe", weights, v) / total
+    return jnp.einsum("hqk,khe->hqe", weights, v) / total
 
 
 def init_mlp(dim: int, hidden: int, d_out: int | None = None) -> Params:
