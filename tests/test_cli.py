@@ -50,3 +50,18 @@ def test_config_command_counts_paper_parameters(capsys):
     assert main(["config", "--preset", "paper"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["model"]["depth"] == 6 and cfg["num_params"] > 40_000_000
+
+
+def test_bench_planner_prints_the_json_fields(capsys):
+    args = ["bench", "planner", "--preset", "tiny", "--candidates", "16", "--iterations", "1", "--reps", "1",
+            "--scaling-candidates", "16", "--scaling-envs", "2", "--json", "--no-torch"]
+    assert main(args) == 0
+    result = _last_json(capsys.readouterr().out)
+    for key in ("preset", "candidates", "iterations", "horizon", "envs", "compile_s", "replan_ms_median",
+                "candidate_steps_per_s", "flops_per_candidate_step", "achieved_gflops", "peak_gflops", "mfu",
+                "torch_eager_replan_ms", "speedup_vs_torch_eager", "torch_compile_replan_ms",
+                "speedup_vs_torch_compile"):
+        assert key in result, key
+    assert result["fast_vs_plain_plan_max_abs_diff"] < 1e-4
+    assert result["torch_eager_replan_ms"] is None and "not run" in result["torch_note"]  # --no-torch
+    assert result["scaling"][0]["envs"] == 2 and result["scaling"][0]["candidate_steps_per_s"] > 0

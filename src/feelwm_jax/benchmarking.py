@@ -291,7 +291,10 @@ def bench_planner(
             except Exception as err:  # torch.compile needs a working C++ toolchain: report, don't fail
                 result["torch_note"] = f"torch.compile did not run: {type(err).__name__}: {str(err)[:200]}"
     else:
-        result["torch_note"] = "PyTorch reference is CPU-only and has no resampler: not run here"
+        result["torch_note"] = (
+            "PyTorch reference not run: --no-torch" if not with_torch
+            else "PyTorch reference not run: it is CPU-only and has no resampler"
+        )
     per_cand_step = replan_s / cand_steps
     table = []
     for k in scaling_candidates:

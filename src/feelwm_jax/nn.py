@@ -132,10 +132,11 @@ def key_value_heads(p: Params, x: jax.Array, num_heads: int) -> jax.Array:
 
 
 def split_heads(p: Params, x: jax.Array, num_heads: int) -> jax.Array:
-    """Dense projection straight into head-major layout: x [L, Din] -> [h, L, e].
+    """Dense projection of the queries straight into head-major layout: x [L, Din] -> [h, L, e].
 
-    Head-major operands let XLA:CPU run the score and value contractions without transposes
-    (measured 1.5x faster attention than the [L, h, e] layout).
+    Head-major queries, token-major keys/values and normalising after the value contraction let
+    XLA:CPU skip transpose copies: an attention layer over 64 candidates x 64 tokens x 128 took
+    11.6 ms this way against 19.5 ms with every operand [L, h, e] (measured on the 2-core CPU).
     """
     d_out = p["w"].shape[1]
     if d_out % num_heads:
