@@ -215,6 +215,10 @@ def test_batched_world_model_planner_runs_and_matches_plain(tiny_cfg, tiny_param
     plain = plan.make_batched_planner(cfg, pcfg, fast=False)(params, ctx, goals, keys, 1.0)
     assert fast.actions.shape == (b, 8, 4)
     np.testing.assert_allclose(fast.actions, plain.actions, atol=1e-4)
+    # Warm start from the shifted previous plans changes the search's starting point.
+    warm = jax.vmap(lambda r: plan.shift_plan(r, pcfg, 0.4))(fast.rates)
+    again = plan.make_batched_planner(cfg, pcfg)(params, ctx, goals, keys, 1.0, warm)
+    assert again.actions.shape == (b, 8, 4) and not np.allclose(again.actions, fast.actions)
     with pytest.raises(ValueError, match="planner horizon 3 != model horizon 8"):
         plan.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
 

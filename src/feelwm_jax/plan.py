@@ -223,13 +223,14 @@ def check_planner_matches_model(pcfg: PlannerConfig, mcfg: ModelConfig) -> None:
 
 
 def make_batched_planner(model_cfg: ModelConfig, cfg: PlannerConfig, fast: bool = True) -> Callable:
-    """Jitted ``planner(params, model_ctx [B...], goal_tokens [B, N, E], keys [B], lambda_fail) -> Plan [B...]``:
-    one CEM per robot, all robots in one compiled program; ``lambda_fail`` is a runtime scalar."""
+    """Jitted ``planner(params, model_ctx [B...], goal_tokens [B, N, E], keys [B], lambda_fail,
+    init_mean=None | [B, H, 3]) -> Plan [B...]``: one CEM per robot, all robots in one compiled
+    program; ``lambda_fail`` is a runtime scalar; ``init_mean`` warm-starts (see ``shift_plan``)."""
     check_planner_matches_model(cfg, model_cfg)
 
-    def planner(params, ctx, goal, keys, lambda_fail):
+    def planner(params, ctx, goal, keys, lambda_fail, init_mean=None):
         rollout_fn = world_model_rollout(params, model_cfg, fast)
-        one = lambda c, g, k: plan(rollout_fn, c, g, k, lambda_fail, cfg)
-        return jax.vmap(one)(ctx, goal, keys)
+        one = lambda c, g, k, m: plan(rollout_fn, c, g, k, lambda_fail, cfg, init_mean=m)
+        return jax.vmap(one)(ctx, goal, keys, init_mean)
 
     return jax.jit(planner)
