@@ -177,15 +177,17 @@ def _time_planner(cfg: ModelConfig, pcfg, envs: int, reps: int, fast: bool = Tru
     }
 
 
-def _torch_replans(cfg: ModelConfig, pcfg, envs: int, reps: int, jax_plan, compile_rollout: bool) -> dict:
-    """Time the PyTorch reference (one robot after another, as the PyTorch codebases plan)."""
+def _torch_replans(cfg: ModelConfig, pcfg, inputs, reps: int, jax_plan, compile_rollout: bool) -> dict:
+    """Time the PyTorch reference on the JAX run's own ``_planner_inputs`` (one robot after another,
+    as the PyTorch codebases plan)."""
     import torch
 
     from feelwm_jax import plan
     from feelwm_jax.torch_reference import TorchFeelWM, cem_plan
 
     torch.set_grad_enabled(False)
-    params, _, goals, keys, (tokens, proprio, past) = _planner_inputs(cfg, envs)
+    params, _, goals, keys, (tokens, proprio, past) = inputs
+    envs = goals.shape[0]
     ref = TorchFeelWM(jax.device_get(params), cfg)
     as_t = lambda x: torch.from_numpy(np.array(x, np.float32))
     noise = [as_t(plan.sampling_noise(keys[b], pcfg)) for b in range(envs)]
@@ -233,7 +235,8 @@ def bench_planner(
     cfg = get_preset(preset).model.with_variant("full")
     pcfg = plan.PlannerConfig(num_candidates=candidates, iterations=iterations)
     peak = matmul_peak_gflops()
-    params, ctx, goals, keys, _ = _planner_inputs(cfg, envs)
+    inputs = _planner_inputs(cfg, envs)
+    params, ctx, goals, keys, _ = inputs
     fast = plan.make_batched_planner(cfg, pcfg, fast=True)
     plain = plan.make_batched_planner(cfg, pcfg, fast=False)
     args = (params, ctx, goals, keys, jnp.float32(1.0))
@@ -275,7 +278,7 @@ def bench_planner(
     }
     if with_torch and jax.default_backend() == "cpu" and not cfg.resampler_latents:
         progress("PyTorch eager reference")
-        eager = _torch_replans(cfg, pcfg, envs, reps, plan_fast, compile_rollout=False)
+        eager = _torch_replans(cfg, pcfg, inputs, reps, plan_fast, compile_rollout=False)
         result["torch_plan_max_abs_diff"] = eager["plan_max_abs_diff"]
         if eager["plan_max_abs_diff"] > 1e-3:
             result["torch_note"] = "PyTorch reference plan differs from the JAX plan: timings withheld"
@@ -284,7 +287,7 @@ def bench_planner(
             result["speedup_vs_torch_eager"] = round(eager["replan_ms_median"] / 1e3 / replan_s, 3)
             try:
                 progress("PyTorch torch.compile reference")
-                comp = _torch_replans(cfg, pcfg, envs, reps, plan_fast, compile_rollout=True)
+                comp = _torch_replans(cfg, pcfg, inputs, reps, plan_fast, compile_rollout=True)
                 result["torch_compile_replan_ms"] = round(comp["replan_ms_median"], 2)
                 result["torch_compile_compile_s"] = round(comp["compile_s"], 2)
                 result["speedup_vs_torch_compile"] = round(comp["replan_ms_median"] / 1e3 / replan_s, 3)

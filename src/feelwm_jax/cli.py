@@ -63,6 +63,9 @@ def cmd_train(args) -> int:
     from feelwm_jax import checkpoint, train
     from feelwm_jax.losses import pos_weight_from_frequency
 
+    if args.steps < 1:
+        print("error: --steps must be >= 1", file=sys.stderr)
+        return 2
     cfg = _build_config(args)
     out = Path(args.out)
     ckpt_dir = out / "checkpoints"
@@ -205,9 +208,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) < 1:
-        print("error: --steps must be >= 1", file=sys.stderr)
-        return 2
     return args.func(args)
 
 
