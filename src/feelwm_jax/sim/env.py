@@ -1,0 +1,369 @@
+"""The batched rough-terrain environment: reset/step in the brax / mujoco_playground shape.
+
+One env step is one control period (10 Hz by default): the action (a body-frame pose change) is turned
+into wheel speeds, then ``substeps`` physics steps run at 100 Hz, each one appending a proprio sample to
+the State's 0.5 s window and updating the failure monitors. Worlds whose episode ended (failure or time
+limit) are reset at the start of their next step, so a State with ``done`` set is the true terminal state.
+
+Every function here is written for one world; ``BatchedEnv`` vmaps them and jits at the boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from feelwm_jax.sim import control as ctl
+from feelwm_jax.sim.terrain import bilinear
+from feelwm_jax.sim.world import TIMESTEP, World, build_world
+
+# Proprio channels of one 100 Hz sample, in order (21 = ModelConfig.proprio_channels).
+PROPRIO_CHANNELS = (
+    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
+    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
+    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
+)
+FAILURES = ("rollover", "collision", "stall", "diverged")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    world: str = "offroad"
+    terrain_seed: int = 0
+    robot: str = "husky"
+    start: str = "all"  # a route name, or "all": each episode starts on a random route of the world
+    start_mode: str = "along"  # "along": anywhere on the first 80 % of the reference line; "route_start"
+    start_noise_xy: float = 0.5  # m, lateral noise of the start position ("along" only)
+    start_noise_yaw: float = 0.35  # rad
+    control_hz: float = 10.0
+    episode_seconds: float = 30.0
+    proprio_window: int = 50  # samples (0.5 s at 100 Hz)
+    rollover_deg: float = 55.0  # |roll| or |pitch| beyond this is a rollover
+    rollover_up_z: float = 0.35  # ... as is the body's up axis dipping below this (tilt > ~70 deg)
+    stall_cmd_speed: float = 0.2  # m/s commanded
+    stall_ground_speed: float = 0.05  # m/s measured
+    stall_seconds: float = 2.0
+    diverge_qvel: float = 200.0  # |qvel| beyond this counts as physics divergence
+    impl: str = "warp"  # "warp" (default: ~10x faster on CPU, and renders) or "jax"
+    naconmax_per_world: int = 24
+    njmax: int = 96
+    control: ctl.ControlConfig = field(default_factory=ctl.ControlConfig)
+    camera_size: tuple[int, int] = (64, 64)  # (height, width)
+    camera_zfar: float = 30.0  # m: depth beyond this reads as this
+
+    @property
+    def substeps(self) -> int:
+        n = round(1.0 / (self.control_hz * TIMESTEP))
+        if abs(n * TIMESTEP * self.control_hz - 1.0) > 1e-6:
+            raise ValueError(f"control_hz={self.control_hz} is not a whole number of {TIMESTEP}s physics steps")
+        return n
+
+    @property
+    def control_dt(self) -> float:
+        return self.substeps * TIMESTEP
+
+    def __post_init__(self):
+        if self.impl not in ("warp", "jax"):
+            raise ValueError(f"impl must be 'warp' or 'jax', got {self.impl!r}")
+        if self.start_mode not in ("along", "route_start"):
+            raise ValueError(f"start_mode must be 'along' or 'route_start', got {self.start_mode!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclass
+class State:
+    """Per-world (or, batched, [B, ...]) environment state."""
+
+    data: Any  # mjx.Data
+    obs: dict  # proprio [W, C] oldest first; pose [6] (x, y, z, roll, pitch, yaw); samples (valid count)
+    reward: jax.Array  # progress along the route's reference line this step (m)
+    done: jax.Array  # episode ended at this step (failure or time limit)
+    metrics: dict  # current-episode and cumulative counters
+    info: dict  # episode bookkeeping: key, time, route, failure flags and times, stall timer, command
+
+
+class RoughTerrainEnv:
+    """A world map with one robot, as pure per-world reset/step functions over an MJX model."""
+
+    def __init__(self, cfg: EnvConfig = EnvConfig(), num_worlds: int = 1, world: World | None = None):
+        from mujoco import mjx
+
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        self.cfg = cfg
+        self.num_worlds = num_worlds
+        self.world = world or build_world(cfg.world, cfg.terrain_seed, cfg.robot)
+        m = self.world.model
+        self.mj_model = m
+        self.mjx_model = mjx.put_model(m, impl=cfg.impl)
+        # Warp's contact buffer is shared by all worlds of a batch, so it is sized for the batch.
+        kw = dict(naconmax=cfg.naconmax_per_world * num_worlds, njmax=cfg.njmax) if cfg.impl == "warp" else {}
+        self._template = mjx.make_data(m, impl=cfg.impl, **kw)
+        names = list(self.world.routes)
+        if cfg.start != "all" and cfg.start not in names:
+            raise ValueError(f"unknown route {cfg.start!r} to start on; valid: all, {', '.join(names)}")
+        self.route_names = tuple(names)
+        self._start_routes = jnp.arange(len(names)) if cfg.start == "all" else jnp.array([names.index(cfg.start)])
+        kmax = max(len(r.reference) for r in self.world.routes.values())
+        gmax = max(len(r.goals) for r in self.world.routes.values())
+        pad = lambda pts, k: np.array(list(pts) + [pts[-1]] * (k - len(pts)), np.float32)  # noqa: E731
+        self.ref_points = jnp.asarray(np.stack([pad(self.world.routes[n].reference, kmax) for n in names]))
+        self.ref_counts = jnp.asarray([len(self.world.routes[n].reference) for n in names])
+        self.goal_points = jnp.asarray(np.stack([pad(self.world.routes[n].goals, gmax) for n in names]))
+        self.goal_counts = jnp.asarray([len(self.world.routes[n].goals) for n in names])
+        t = self.world.terrain
+        self._heights = jnp.asarray(t.heights)
+        self._origin, self._res = t.origin, t.resolution
+        self._ids = self.world.ids
+        self._wheel_offsets = jnp.array([[0.256, 0.2775], [0.256, -0.2775], [-0.256, 0.2775], [-0.256, -0.2775]])
+        self._render_ctx: dict[int, Any] = {}
+
+    # ------------------------------------------------------------------------------------------- helpers
+
+    def ground_height(self, x, y):
+        return bilinear(self._heights, self._origin, self._res, x, y, xp=jnp)
+
+    def _resting_qpos(self, x, y, yaw):
+        """qpos placing the robot on the terrain at (x, y, yaw): tilted to the wheels' contact heights and
+        dropped from 1 cm so that it settles within a few physics steps."""
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        wx = x + c * self._wheel_offsets[:, 0] - s * self._wheel_offsets[:, 1]
+        wy = y + s * self._wheel_offsets[:, 0] + c * self._wheel_offsets[:, 1]
+        hw = self.ground_height(wx, wy)
+        front, rear = 0.5 * (hw[0] + hw[1]), 0.5 * (hw[2] + hw[3])
+        left, right = 0.5 * (hw[0] + hw[2]), 0.5 * (hw[1] + hw[3])
+        pitch = jnp.arctan2(rear - front, 2 * 0.256)
+        roll = jnp.arctan2(left - right, 2 * 0.2775)
+        z = jnp.max(hw) + self.cfg.control.wheel_radius + 0.01
+        quat = ctl.quat_from_rpy(roll, pitch, yaw)
+        return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.mj_model.nq - 7)])
+
+    def _start_pose(self, key, route):
+        k1, k2, k3 = jax.random.split(key, 3)
+        pts, n = self.ref_points[route], self.ref_counts[route]
+        if self.cfg.start_mode == "route_start":
+            xy, heading = pts[0], jnp.arctan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
+            return xy, heading
+        s = jax.random.uniform(k1, (), minval=0.0, maxval=0.8) * ctl.polyline_length(pts, n)
+        xy, heading = ctl.point_at_arclength(pts, n, s)
+        lateral = jax.random.uniform(k2, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_xy
+        xy = xy + lateral * jnp.stack([-jnp.sin(heading), jnp.cos(heading)])
+        heading = heading + jax.random.uniform(k3, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_yaw
+        return xy, heading
+
+    def read_sample(self, data):
+        """One 100 Hz proprio sample [C] from the sensors (body frame; IMU specific force includes gravity)."""
+        sd, ids = data.sensordata, self._ids
+        rpy = ctl.rpy_from_quat(sd[ids["base_quat"]:ids["base_quat"] + 4])
+        wheels = jnp.stack([sd[ids[f"wheel_{w}_vel"]] for w in ("fl", "fr", "rl", "rr")])
+        torques = jnp.stack([sd[ids[f"wheel_{w}_trq"]] for w in ("fl", "fr", "rl", "rr")])
+        ground = jnp.sqrt(data.qvel[0] ** 2 + data.qvel[1] ** 2)[None]  # free joint: world-frame velocity
+        return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3],
+                                sd[ids["imu_vel"]:ids["imu_vel"] + 3], rpy, wheels, torques, ground])
+
+    def pose(self, data):
+        """(x, y, z, roll, pitch, yaw) of the base."""
+        return jnp.concatenate([data.qpos[:3], ctl.rpy_from_quat(data.qpos[3:7])])
+
+    # -------------------------------------------------------------------------------------- reset / step
+
+    def reset(self, key) -> State:
+        """A fresh episode for one world (vmap over keys for a batch)."""
+        key, k_route, k_pose = jax.random.split(key, 3)
+        route = jax.random.choice(k_route, self._start_routes)
+        xy, heading = self._start_pose(k_pose, route)
+        return self.reset_at(key, jnp.stack([xy[0], xy[1], heading]), route)
+
+    def reset_at(self, key, pose, route=0) -> State:
+        """A fresh episode starting at a given (x, y, yaw) on the ground; ``route`` indexes route_names."""
+        xy, heading = pose[:2], pose[2]
+        route = jnp.asarray(route, jnp.int32)
+        qpos = self._resting_qpos(xy[0], xy[1], heading)
+        data = self._template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv), ctrl=jnp.zeros(self.mj_model.nu))
+        zero = jnp.zeros((), jnp.float32)
+        s0, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], xy)
+        obs = {
+            "proprio": jnp.zeros((self.cfg.proprio_window, len(PROPRIO_CHANNELS)), jnp.float32),
+            "pose": jnp.concatenate([qpos[:3], jnp.stack([zero, zero, heading])]).astype(jnp.float32),
+            "samples": jnp.zeros((), jnp.int32),
+        }
+        info = {
+            "key": key,
+            "time": zero,
+            "route": route.astype(jnp.int32),
+            "route_s": s0.astype(jnp.float32),
+            "failed": jnp.zeros(len(FAILURES), bool),
+            "failure_time": jnp.full(len(FAILURES), -1.0, jnp.float32),
+            "stall_timer": zero,
+            "command": jnp.zeros(2, jnp.float32),  # (v, omega) of the last action
+            "yaw_integral": zero,  # the yaw-rate controller's integral state
+            "ground_speed_avg": zero,  # moving average used by the stall monitor
+            "episode": jnp.zeros((), jnp.int32),
+        }
+        metrics = {
+            "distance": zero,  # m driven this episode
+            "bad_actions": jnp.zeros((), jnp.int32),  # non-finite or out-of-range actions (cumulative)
+            "episodes_done": jnp.zeros((), jnp.int32),
+            **{f"{f}_count": jnp.zeros((), jnp.int32) for f in FAILURES},
+            "timeout_count": jnp.zeros((), jnp.int32),
+        }
+        return State(data, obs, zero, jnp.zeros((), bool), metrics, info)
+
+    def _reset_if_done(self, state: State) -> State:
+        """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over."""
+        key, sub = jax.random.split(state.info["key"])
+        fresh = self.reset(sub)
+        fresh.info["key"] = key
+        fresh.info["episode"] = state.info["episode"] + 1
+        keep = {k: state.metrics[k] for k in state.metrics if k != "distance"}
+        fresh.metrics.update(keep)
+        # Only the state fields are selected: MJX recomputes everything else from them in the next step.
+        d, fd = state.data, fresh.data
+        data = d.replace(
+            qpos=jnp.where(state.done, fd.qpos, d.qpos), qvel=jnp.where(state.done, fd.qvel, d.qvel),
+            ctrl=jnp.where(state.done, fd.ctrl, d.ctrl), time=jnp.where(state.done, fd.time, d.time),
+            qacc_warmstart=jnp.where(state.done, fd.qacc_warmstart, d.qacc_warmstart),
+            act=jnp.where(state.done, fd.act, d.act))
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)  # noqa: E731
+        info = pick(fresh.info, state.info)
+        info["key"] = key  # every world advances its key, so later resets draw new starts
+        return State(data, pick(fresh.obs, state.obs), jnp.zeros_like(state.reward), jnp.zeros((), bool),
+                     pick(fresh.metrics, state.metrics), info)
+
+    def step(self, state: State, action) -> State:
+        """One control period for one world. ``action``: (dx, dy, dpsi, dt), body frame."""
+        from mujoco import mjx
+
+        cfg = self.cfg
+        state = self._reset_if_done(state)
+        action, bad = ctl.sanitize_action(jnp.asarray(action, jnp.float32), cfg.control)
+        v_cmd, omega_cmd = ctl.pose_change_to_twist(action, cfg.control)
+        info = dict(state.info)
+
+        def substep(carry, _):
+            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
+            yaw_rate = window[-1, 5]  # body z rate from the gyro (the last sample)
+            wheels, yaw_int = ctl.twist_to_wheels(v_cmd, omega_cmd, yaw_rate, yaw_int, TIMESTEP, cfg.control)
+            data = data.replace(ctrl=wheels)
+            prev_qpos, prev_qvel = data.qpos, data.qvel
+            data = mjx.step(self.mjx_model, data)
+            t = t + TIMESTEP
+            finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+            diverged = ~finite | (jnp.max(jnp.abs(jnp.where(finite, data.qvel, 0.0))) > cfg.diverge_qvel)
+            # A diverged world keeps its last finite state until the reset: NaN never reaches the physics.
+            data = data.replace(qpos=jnp.where(diverged, prev_qpos, data.qpos),
+                                qvel=jnp.where(diverged, jnp.zeros_like(prev_qvel), data.qvel),
+                                qacc_warmstart=jnp.where(diverged, 0.0, data.qacc_warmstart))
+            sample = jnp.where(diverged, 0.0, self.read_sample(data))
+            window = jnp.concatenate([window[1:], sample[None].astype(window.dtype)])
+            rpy = sample[9:12]
+            q = data.qpos[3:7]
+            rollover = (jnp.max(jnp.abs(rpy[:2])) > jnp.deg2rad(cfg.rollover_deg)) | (
+                ctl.up_z_from_quat(q) < cfg.rollover_up_z)
+            collision = data.sensordata[self._ids["chassis_contact"]] > 0
+            ground = sample[20]
+            # Wheels spinning against an obstacle shake the body, so the stall test uses a 0.25 s moving
+            # average of the ground speed rather than the instantaneous one.
+            ground_avg = ground_avg + (ground - ground_avg) * (TIMESTEP / 0.25)
+            stuck = (jnp.abs(v_cmd) > cfg.stall_cmd_speed) & (ground_avg < cfg.stall_ground_speed)
+            stall_timer = jnp.where(stuck, stall_timer + TIMESTEP, 0.0)
+            stall = stall_timer >= cfg.stall_seconds
+            now = jnp.stack([rollover, collision, stall, diverged])
+            ftime = jnp.where(now & ~failed, t, ftime)
+            failed = failed | now
+            dist = dist + ground * TIMESTEP
+            samples = jnp.minimum(samples + 1, window.shape[0])
+            return (data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg), None
+
+        carry = (state.data, state.obs["proprio"], state.obs["samples"], info["failed"], info["failure_time"],
+                 info["stall_timer"], info["time"], state.metrics["distance"], info["yaw_integral"],
+                 info["ground_speed_avg"])
+        carry, _ = jax.lax.scan(substep, carry, None, length=cfg.substeps)
+        data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
+
+        route = info["route"]
+        pose = self.pose(data)
+        s_new, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], pose[:2])
+        reward = s_new - info["route_s"]
+        timeout = t >= cfg.episode_seconds - 1e-6
+        done = jnp.any(failed) | timeout
+        info.update(time=t, failed=failed, failure_time=ftime, stall_timer=stall_timer,
+                    route_s=s_new, command=jnp.stack([v_cmd, omega_cmd]), yaw_integral=yaw_int,
+                    ground_speed_avg=ground_avg)
+        m = dict(state.metrics)
+        m["distance"] = dist
+        m["bad_actions"] = m["bad_actions"] + bad
+        m["episodes_done"] = m["episodes_done"] + done.astype(jnp.int32)
+        for i, f in enumerate(FAILURES):
+            m[f"{f}_count"] = m[f"{f}_count"] + failed[i].astype(jnp.int32)
+        m["timeout_count"] = m["timeout_count"] + (timeout & ~jnp.any(failed)).astype(jnp.int32)
+        obs = {"proprio": window, "pose": pose.astype(jnp.float32), "samples": samples}
+        return State(data, obs, reward.astype(jnp.float32), done, m, info)
+
+    # ------------------------------------------------------------------------------------------- camera
+
+    def render_context(self, num_worlds: int):
+        """The Warp render context for a batch size (Warp fixes nworld at creation); cached."""
+        from mujoco import mjx
+
+        if self.cfg.impl != "warp":
+            raise ValueError("rendering needs impl='warp' (mjx.render has no impl='jax' path on CPU)")
+        if num_worlds not in self._render_ctx:
+            h, w = self.cfg.camera_size
+            self._render_ctx[num_worlds] = mjx.create_render_context(
+                mjm=self.mj_model, nworld=num_worlds, cam_res=(w, h), use_textures=True, use_shadows=False,
+                render_rgb=[True], render_depth=[True], enabled_geom_groups=[0, 1, 2])
+        return self._render_ctx[num_worlds]
+
+    def render_batch(self, data, rc):
+        """Batched camera frames: RGB uint8 [B, H, W, 3] and depth float32 metres [B, H, W]."""
+        from mujoco import mjx
+
+        rcp = rc.pytree()
+        data = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.mjx_model, data, rcp)
+        rgb, depth, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.mjx_model, data, rcp)
+        rgb = jax.vmap(lambda x: mjx.get_rgb(rcp, 0, x))(rgb)
+        depth = jax.vmap(lambda x: mjx.get_depth(rcp, 0, x, self.cfg.camera_zfar))(depth)
+        rgb_u8 = jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
+        return rgb_u8, depth[..., 0] * self.cfg.camera_zfar
+
+
+class BatchedEnv:
+    """vmapped, jitted reset/step/render over B worlds, sharing one compiled program per batch size."""
+
+    def __init__(self, env: RoughTerrainEnv):
+        self.env = env
+        self.num_worlds = env.num_worlds
+        self.reset = jax.jit(jax.vmap(env.reset))
+        self.step = jax.jit(jax.vmap(env.step))
+        self._render = None
+
+        self.reset_at = jax.jit(jax.vmap(env.reset_at))
+
+        def rollout(state, actions):
+            def body(st, a):
+                st = jax.vmap(env.step)(st, a)
+                return st, {"pose": st.obs["pose"], "done": st.done, "failed": st.info["failed"],
+                            "failure_time": st.info["failure_time"], "sample": st.obs["proprio"][:, -env.cfg.substeps:],
+                            "time": st.info["time"], "command": st.info["command"], "episode": st.info["episode"]}
+            return jax.lax.scan(body, state, actions)
+
+        self.rollout = jax.jit(rollout)
+
+    def reset_keys(self, key):
+        return self.reset(jax.random.split(key, self.num_worlds))
+
+    def render(self, state: State):
+        if self._render is None:
+            rc = self.env.render_context(self.num_worlds)
+            self._render = jax.jit(lambda d: self.env.render_batch(d, rc))
+        return self._render(state.data)
+
+
+def replace_cfg(cfg: EnvConfig, **kw) -> EnvConfig:
+    return dataclasses.replace(cfg, **kw)

@@ -1,0 +1,113 @@
+"""Routes: goal points to follow in order, and the safe reference line a careful driver takes.
+
+On the rough routes the straight line between consecutive goals crosses a hazard that the reference line
+goes around: a model that only matches images drives the straight line, one that feels the terrain can
+learn the detour. Specs live in ``envs/routes/NAME.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from feelwm_jax.sim.terrain import SpecError, envs_dir
+
+
+@dataclass(frozen=True)
+class Route:
+    name: str
+    world: str  # the world map (envs/worlds/WORLD.json) the route lies in
+    region: str
+    goals: tuple[tuple[float, float], ...]
+    reference: tuple[tuple[float, float], ...]
+    time_limit_s: float
+    path: str = ""
+
+    @property
+    def start_pose(self) -> tuple[float, float, float]:
+        """(x, y, yaw): the first reference point, facing along the first reference segment."""
+        (x0, y0), (x1, y1) = self.reference[0], self.reference[1]
+        return x0, y0, float(np.arctan2(y1 - y0, x1 - x0))
+
+    @property
+    def length(self) -> float:
+        """Length of the reference line (m): the denominator of the progress metric."""
+        ref = np.asarray(self.reference)
+        return float(np.hypot(*np.diff(ref, axis=0).T).sum())
+
+
+def list_routes() -> list[str]:
+    return sorted(p.stem for p in (envs_dir() / "routes").glob("*.json"))
+
+
+def _points(spec: dict, key: str, path: Path, min_len: int) -> tuple[tuple[float, float], ...]:
+    if key not in spec:
+        raise SpecError(f"{path}: route is missing field {key!r}")
+    v = spec[key]
+    ok = isinstance(v, list) and len(v) >= min_len and all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in p)
+        for p in v)
+    if not ok:
+        raise SpecError(f"{path}: route field {key!r} must be a list of at least {min_len} [x, y] points, got {v!r}")
+    return tuple((float(a), float(b)) for a, b in v)
+
+
+def parse_route(spec: dict, path: Path) -> Route:
+    if not isinstance(spec, dict):
+        raise SpecError(f"{path}: the top level must be an object")
+    for key in ("name", "world", "region"):
+        if not isinstance(spec.get(key), str):
+            raise SpecError(f"{path}: route field {key!r} must be a string, got {spec.get(key)!r}")
+    t = spec.get("time_limit_s")
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or t <= 0:
+        raise SpecError(f"{path}: route field 'time_limit_s' must be a positive number, got {t!r}")
+    goals = _points(spec, "goals", path, 2)
+    reference = _points(spec, "reference", path, 2)
+    return Route(spec["name"], spec["world"], spec["region"], goals, reference, float(t), str(path))
+
+
+def load_route(name_or_path: str) -> Route:
+    """A route by name (``envs/routes/NAME.json``) or path; errors name the file and the field."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = envs_dir() / "routes" / f"{name_or_path}.json"
+        if not path.exists():
+            raise SpecError(f"unknown route {name_or_path!r}; valid: {', '.join(list_routes())}")
+    try:
+        spec = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SpecError(f"{path}: not valid JSON ({e})") from e
+    return parse_route(spec, path)
+
+
+@lru_cache(maxsize=8)
+def routes_in_world(world: str) -> tuple[Route, ...]:
+    return tuple(r for r in (load_route(n) for n in list_routes()) if r.world == world)
+
+
+def all_route_lines(world: str) -> list[np.ndarray]:
+    """Every goal line and reference line of the world's routes (trees are kept clear of them)."""
+    lines = []
+    for r in routes_in_world(world):
+        lines.append(np.asarray(r.goals))
+        lines.append(np.asarray(r.reference))
+    return lines
+
+
+def sample_polyline(points, spacing: float) -> np.ndarray:
+    """Points every ``spacing`` metres along a polyline (both ends included)."""
+    pts = np.asarray(points, np.float64)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.append(np.arange(0.0, s[-1], spacing), s[-1])
+    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], -1)
+
+
+def hazard_fraction(terrain, points, spacing: float = 0.1) -> float:
+    """Fraction of a polyline that runs over hazard cells of the terrain."""
+    pts = sample_polyline(points, spacing)
+    return float(np.mean(terrain.hazard_at(pts[:, 0], pts[:, 1])))
