@@ -203,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip scaling entries estimated to take longer than this")
     bp.add_argument("--json", action="store_true", help="one-line JSON")
     bp.set_defaults(func=cmd_bench)
+
+    from feelwm_jax.encoders.cli import register as register_encoders
+
+    register_encoders(sub, bsub)  # `feelwm encode` and `feelwm bench encoders`
     return parser
 
 
