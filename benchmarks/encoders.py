@@ -1,0 +1,16 @@
+"""Frozen-encoder throughput and the goal ranking that chose the CPU default, printed as JSON.
+
+    python benchmarks/encoders.py --json      # = feelwm bench encoders --json
+    python benchmarks/encoders.py --dino vits14 vitb14 vitl14 --dino-sizes 224 448 --dino-batch 32   # on a GPU
+
+DINOv2 at random init (S/14 and B/14 at 224 and 112 px by default), the patch encoders at 64 x 64
+RGB-D for batches 1 / 64 / 256, host preprocessing, and the ranking accuracy of every cheap candidate
+on synthetic routes. Compile time is reported apart from steady-state time.
+"""
+
+import sys
+
+from feelwm_jax.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["bench", "encoders", *sys.argv[1:]]))
