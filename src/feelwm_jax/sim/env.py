@@ -48,6 +48,7 @@ class EnvConfig:
     stall_cmd_speed: float = 0.2  # m/s commanded
     stall_ground_speed: float = 0.05  # m/s measured
     stall_seconds: float = 2.0
+    goal_radius: float = 1.0  # m: reaching the route's final goal ends the episode (a success, not a failure)
     diverge_qvel: float = 200.0  # |qvel| beyond this counts as physics divergence
     impl: str = "warp"  # "warp" (default: ~10x faster on CPU, and renders) or "jax"
     naconmax_per_world: int = 24
@@ -119,6 +120,7 @@ class RoughTerrainEnv:
         t = self.world.terrain
         self._heights = jnp.asarray(t.heights)
         self._origin, self._res = t.origin, t.resolution
+        self._extent = t.extent
         self._ids = self.world.ids
         self._wheel_offsets = jnp.array([[0.256, 0.2775], [0.256, -0.2775], [-0.256, 0.2775], [-0.256, -0.2775]])
         self._render_ctx: dict[int, Any] = {}
@@ -203,6 +205,7 @@ class RoughTerrainEnv:
             "command": jnp.zeros(2, jnp.float32),  # (v, omega) of the last action
             "yaw_integral": zero,  # the yaw-rate controller's integral state
             "ground_speed_avg": zero,  # moving average used by the stall monitor
+            "arrived": jnp.zeros((), bool),  # within goal_radius of the final goal (ends the episode)
             "episode": jnp.zeros((), jnp.int32),
         }
         metrics = {
@@ -211,6 +214,8 @@ class RoughTerrainEnv:
             "episodes_done": jnp.zeros((), jnp.int32),
             **{f"{f}_count": jnp.zeros((), jnp.int32) for f in FAILURES},
             "timeout_count": jnp.zeros((), jnp.int32),
+            "arrived_count": jnp.zeros((), jnp.int32),
+            "left_map_count": jnp.zeros((), jnp.int32),
         }
         return State(data, obs, zero, jnp.zeros((), bool), metrics, info)
 
@@ -291,7 +296,13 @@ class RoughTerrainEnv:
         s_new, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], pose[:2])
         reward = s_new - info["route_s"]
         timeout = t >= cfg.episode_seconds - 1e-6
-        done = jnp.any(failed) | timeout
+        final_goal = self.goal_points[route, self.goal_counts[route] - 1]
+        arrived = (jnp.sqrt(jnp.sum((pose[:2] - final_goal) ** 2)) < cfg.goal_radius) & ~jnp.any(failed)
+        x0, x1, y0, y1 = self._extent
+        margin = 1.0  # m: the map ends in a cliff, so leaving it ends the episode (not counted as a failure)
+        left_map = (pose[0] < x0 + margin) | (pose[0] > x1 - margin) | (pose[1] < y0 + margin) | (pose[1] > y1 - margin)
+        left_map = left_map & ~jnp.any(failed)
+        done = jnp.any(failed) | timeout | arrived | left_map
         info.update(time=t, failed=failed, failure_time=ftime, stall_timer=stall_timer,
                     route_s=s_new, command=jnp.stack([v_cmd, omega_cmd]), yaw_integral=yaw_int,
                     ground_speed_avg=ground_avg)
@@ -301,7 +312,11 @@ class RoughTerrainEnv:
         m["episodes_done"] = m["episodes_done"] + done.astype(jnp.int32)
         for i, f in enumerate(FAILURES):
             m[f"{f}_count"] = m[f"{f}_count"] + failed[i].astype(jnp.int32)
-        m["timeout_count"] = m["timeout_count"] + (timeout & ~jnp.any(failed)).astype(jnp.int32)
+        m["timeout_count"] = m["timeout_count"] + (timeout & ~jnp.any(failed) & ~arrived & ~left_map).astype(
+            jnp.int32)
+        m["arrived_count"] = m["arrived_count"] + arrived.astype(jnp.int32)
+        m["left_map_count"] = m["left_map_count"] + left_map.astype(jnp.int32)
+        info["arrived"] = arrived
         obs = {"proprio": window, "pose": pose.astype(jnp.float32), "samples": samples}
         return State(data, obs, reward.astype(jnp.float32), done, m, info)
 

@@ -249,7 +249,7 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
             h += w * hz["amplitude"] * bumps
             for _ in range(int(hz["rocks"])):
                 ang, rad = rng.uniform(0, 2 * np.pi), r * np.sqrt(rng.uniform(0.0, 0.8))
-                rr = float(rng.uniform(0.14, 0.3))
+                rr = float(rng.uniform(0.18, 0.38))
                 obstacles.append(("rock", (cx + rad * np.cos(ang), cy + rad * np.sin(ang)), rr))
         elif kind == "root_ridges":
             # Parallel ridges crossing the segment start->end, like exposed roots.
@@ -412,15 +412,16 @@ def save_map_png(terrain: Terrain, path, routes=(), trajectories=(), failures=()
         ax.scatter(goals[:, 0], goals[:, 1], marker="*", s=90, color="gold", ec="k", lw=0.5, zorder=5)
     for label, xy in trajectories:
         xy = np.asarray(xy)
-        ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=label)
+        ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=label or None)
     markers = {"rollover": ("X", "red"), "collision": ("s", "orange"), "stall": ("o", "yellow"),
                "diverged": ("P", "magenta")}
     for kind, x, y in failures:
         m, c = markers.get(kind, ("x", "red"))
         ax.scatter([x], [y], marker=m, s=60, color=c, ec="k", lw=0.5, zorder=6)
     handles = [plt.Line2D([], [], marker=m, color=c, ls="", label=k) for k, (m, c) in markers.items()]
-    if trajectories and len(trajectories) <= 12:
-        handles += ax.get_legend_handles_labels()[0]
+    labelled = [h for h in ax.get_legend_handles_labels()[0] if not h.get_label().startswith("_")]
+    if len(labelled) <= 12:
+        handles += labelled
     ax.legend(handles=handles, loc="lower right", fontsize=7, ncol=2)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

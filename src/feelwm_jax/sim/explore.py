@@ -1,0 +1,114 @@
+"""Exploratory driving for data collection, and the chunked, compiled drive loop that records it.
+
+The policy drives in segments of a few seconds. Most segments follow the route's safe reference line at a
+moderate speed; "risky" segments head straight for the next goal at full speed, which is exactly where the
+hazards lie (rock fields, the side slope, the ditch); "wander" segments steer off at random. Within a
+segment speed and heading drift smoothly (Ornstein-Uhlenbeck), so commands are smooth but varied. The
+failure rate this gives is measured by ``feelwm sim`` (see benchmarks/README.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from feelwm_jax.sim import control as ctl
+from feelwm_jax.sim.env import BatchedEnv, RoughTerrainEnv, State
+
+MODES = ("follow", "risky", "wander")
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    mode_probs: tuple[float, float, float] = (0.35, 0.5, 0.15)  # follow, risky, wander
+    segment_seconds: tuple[float, float] = (2.0, 6.0)
+    speed_range: tuple[float, float] = (0.3, 0.9)  # follow / wander target speeds
+    risky_speed: float = 1.0
+    lookahead: float = 1.5  # m along the line being followed
+    heading_noise: float = 0.3  # rad, stationary std of the heading offset (follow / risky)
+    wander_noise: float = 1.0  # rad, ... while wandering
+    noise_tau: float = 1.5  # s, correlation time of the speed and heading drift
+
+
+def init_policy(key) -> dict:
+    """Per-world policy state (vmap over keys)."""
+    return {"key": key, "mode": jnp.zeros((), jnp.int32), "timer": jnp.zeros(()), "speed": jnp.full((), 0.5),
+            "heading": jnp.zeros(()), "speed_target": jnp.full((), 0.5)}
+
+
+def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state: State):
+    """One world's next action (dx, dy, dpsi, dt) and policy state."""
+    dt = env.cfg.control_dt
+    key, k_mode, k_len, k_speed, k_h, k_s = jax.random.split(pstate["key"], 6)
+    new_segment = (pstate["timer"] <= 0.0) | state.done
+    mode = jnp.where(new_segment, jax.random.choice(k_mode, 3, p=jnp.asarray(cfg.mode_probs)), pstate["mode"])
+    timer = jnp.where(new_segment, jax.random.uniform(k_len, (), minval=cfg.segment_seconds[0],
+                                                      maxval=cfg.segment_seconds[1]), pstate["timer"]) - dt
+    target = jax.random.uniform(k_speed, (), minval=cfg.speed_range[0], maxval=cfg.speed_range[1])
+    speed_target = jnp.where(new_segment, jnp.where(mode == 1, cfg.risky_speed, target), pstate["speed_target"])
+    # Ornstein-Uhlenbeck drift of speed and heading offset.
+    a = dt / cfg.noise_tau
+    sigma = jnp.where(mode == 2, cfg.wander_noise, cfg.heading_noise)
+    heading = pstate["heading"] * (1 - a) + sigma * jnp.sqrt(2 * a) * jax.random.normal(k_h)
+    speed = pstate["speed"] + (speed_target - pstate["speed"]) * a * 2 + 0.1 * jnp.sqrt(a) * jax.random.normal(k_s)
+    speed = jnp.clip(speed, 0.1, env.cfg.control.v_max)
+
+    pose = state.obs["pose"]
+    xy, yaw = pose[:2], pose[5]
+    route = state.info["route"]
+    ref, nref = env.ref_points[route], env.ref_counts[route]
+    goals, ngoals = env.goal_points[route], env.goal_counts[route]
+    s_ref, _, _ = ctl.project_on_polyline(ref, nref, xy)
+    s_goal, _, _ = ctl.project_on_polyline(goals, ngoals, xy)
+    p_ref, _ = ctl.point_at_arclength(ref, nref, s_ref + cfg.lookahead)
+    p_goal, _ = ctl.point_at_arclength(goals, ngoals, s_goal + cfg.lookahead)
+    target_xy = jnp.where(mode == 1, p_goal, p_ref)
+    # Rotate the line of sight to the target by the heading offset.
+    rel = target_xy - xy
+    c, s = jnp.cos(heading), jnp.sin(heading)
+    target_xy = xy + jnp.stack([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]])
+    v, omega = ctl.pursue_point(xy, yaw, target_xy, speed, env.cfg.control)
+    action = ctl.twist_to_pose_change(v, omega, jnp.asarray(dt))
+    new = {"key": key, "mode": mode, "timer": timer, "speed": speed, "heading": heading,
+           "speed_target": speed_target}
+    return action, new
+
+
+def make_drive_chunk(benv: BatchedEnv, steps: int, policy=None, render: bool = True):
+    """A jitted function driving all worlds for ``steps`` control steps:
+    ``(state, pstate) -> (state, pstate, log)`` where log holds, per step [steps, B, ...]: the action, the
+    pose, the 100 Hz proprio samples of the step, failure flags and times, done, episode index, time,
+    command and (when ``render``) the camera frame taken after the step.
+
+    ``policy(pstate, state) -> (action, pstate)`` acts for one world; the exploratory policy by default."""
+    env = benv.env
+    if policy is None:
+        cfg = ExploreConfig()
+        policy = lambda p, s: explore_action(env, cfg, p, s)  # noqa: E731
+    rc = env.render_context(benv.num_worlds) if render else None
+    n = env.cfg.substeps
+
+    def body(carry, _):
+        state, pstate = carry
+        action, pstate = jax.vmap(policy)(pstate, state)
+        state = jax.vmap(env.step)(state, action)
+        log = {"action": action, "pose": state.obs["pose"], "samples": state.obs["proprio"][:, -n:],
+               "failed": state.info["failed"], "failure_time": state.info["failure_time"], "done": state.done,
+               "episode": state.info["episode"], "time": state.info["time"], "command": state.info["command"],
+               "route": state.info["route"], "arrived": state.info["arrived"]}
+        if render:
+            log["rgb"], log["depth"] = env.render_batch(state.data, rc)
+        return (state, pstate), log
+
+    @jax.jit
+    def chunk(state, pstate):
+        (state, pstate), log = jax.lax.scan(body, (state, pstate), None, length=steps)
+        return state, pstate, log
+
+    return chunk
+
+
+def init_policy_batch(key, num_worlds: int) -> dict:
+    return jax.vmap(init_policy)(jax.random.split(key, num_worlds))

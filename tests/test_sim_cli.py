@@ -1,0 +1,54 @@
+"""`feelwm sim` end to end on a tiny run, and its refusals."""
+
+import json
+
+import cv2
+import numpy as np
+
+from feelwm_jax.cli import main
+
+
+def test_sim_writes_video_map_and_summary(tmp_path, capsys):
+    out = tmp_path / "sim"
+    rc = main(["sim", "--world", "hill", "--worlds", "2", "--seconds", "1", "--out", str(out), "--video-worlds", "2"])
+    assert rc == 0
+    printed = capsys.readouterr()
+    assert "failures in 2 worlds" in printed.out and "[sim]" in printed.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["worlds"] == 2 and set(summary["failures"]) == {"rollover", "collision", "stall", "diverged"}
+    cap = cv2.VideoCapture(str(out / "sim.mp4"))
+    frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    assert ok and frames == 10  # 1 s at the 10 Hz camera
+    assert frame.shape[1] == 2 * frame.shape[0]  # two worlds side by side
+    assert frame.std() > 10  # a rendered scene, not a blank image
+    img = cv2.imread(str(out / "map.png"))
+    assert img is not None and img.shape[1] > 1000
+
+
+def test_sim_refuses_unknown_world(tmp_path, capsys):
+    rc = main(["sim", "--world", "moon", "--out", str(tmp_path)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "unknown world 'moon'" in err and "forest" in err and "hill" in err
+
+
+def test_exploratory_actions_are_finite_and_within_limits():
+    import jax
+
+    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+    from feelwm_jax.sim.explore import ExploreConfig, explore_action, init_policy_batch
+
+    env = RoughTerrainEnv(EnvConfig(start="forest"), num_worlds=3)
+    state = BatchedEnv(env).reset_keys(jax.random.key(0))
+    pstate = init_policy_batch(jax.random.key(1), 3)
+    act = jax.jit(jax.vmap(lambda p, s: explore_action(env, ExploreConfig(), p, s)))
+    speeds = []
+    for _ in range(30):
+        a, pstate = act(pstate, state)
+        a = np.asarray(a)
+        assert np.all(np.isfinite(a)) and np.allclose(a[:, 3], 0.1)
+        speeds.append(np.hypot(a[:, 0], a[:, 1]) / 0.1)
+    speeds = np.array(speeds)
+    assert speeds.max() <= 1.0 + 1e-5 and speeds.std() > 0.01  # varied, within the Husky's 1 m/s
+    assert np.abs(np.diff(speeds, axis=0)).max() < 0.5  # smooth commands
