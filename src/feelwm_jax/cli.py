@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     from feelwm_jax.encoders.cli import register as register_encoders
 
     register_encoders(sub, bsub)  # `feelwm encode` and `feelwm bench encoders`
+    from feelwm_jax.sim.cli import register as register_sim
+
+    register_sim(sub, bsub)  # `feelwm sim` and `feelwm bench sim`
     return parser
 
 
