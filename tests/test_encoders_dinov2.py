@@ -36,10 +36,16 @@ MODELS = {
 
 
 def _randomize(model, seed):
+    """Every parameter random: O(1) embeddings, biases, norms and layer-scales; kernels of gain ~1.5."""
     gen = torch.Generator().manual_seed(seed)
     for name, p in model.named_parameters():
-        base = 1.0 if name.endswith(("norm1.weight", "norm2.weight", "layernorm.weight", "lambda1")) else 0.0
-        p.copy_(base + (0.3 if p.ndim > 1 else 0.5) * torch.randn(p.shape, generator=gen))
+        noise = torch.randn(p.shape, generator=gen)
+        if name.endswith(("norm1.weight", "norm2.weight", "layernorm.weight", "lambda1")):
+            p.copy_(1.0 + 0.5 * noise)
+        elif p.ndim == 1 or name.startswith("embeddings.") and "patch_embeddings" not in name:
+            p.copy_(0.5 * noise)
+        else:
+            p.copy_(1.5 / p[0].numel() ** 0.5 * noise)
 
 
 @pytest.fixture(scope="module")
@@ -265,3 +271,20 @@ def test_cli_encode_matches_torch(hf_models, tmp_path, capsys):
     assert "hf download" in capsys.readouterr().err
     assert main(args + ["--images", paths[0], str(tmp_path / "absent.png")]) == 2
     assert "absent.png" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["dinov2_vits14", "dinov2_vits14_reg"])
+def test_published_size_through_the_registry(tmp_path, name):
+    """A ViT-S/14 shaped as published (518-px position grid, 37 x 37), random weights, at the 224-px
+    default: the 37 -> 16 interpolation of both conventions, and the registry's architecture check."""
+    reg = name.endswith("_reg")
+    cls_, model_cls = (Dinov2WithRegistersConfig, Dinov2WithRegistersModel) if reg else (Dinov2Config, Dinov2Model)
+    model = model_cls(cls_(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14,
+                           image_size=518, **({"num_register_tokens": 4} if reg else {}))).eval()
+    _randomize(model, 7)
+    model.save_pretrained(tmp_path)
+    enc = encoders.load(name, tmp_path)
+    assert (enc.spec.tokens_per_frame, enc.spec.token_dim, enc.spec.input_size) == (256, 384, (224, 224))
+    x = encoders.prepare(enc.spec, np.random.default_rng(0).integers(0, 256, (1, 64, 64, 3), dtype=np.uint8))
+    tokens = jax.jit(enc.encode)(enc.params, x)
+    np.testing.assert_allclose(np.asarray(tokens), _torch_tokens(model, x, 4 if reg else 0)[0], atol=TOL)

@@ -95,14 +95,19 @@ def _read_file(f: Path) -> dict[str, np.ndarray]:
         from safetensors import safe_open
 
         out = {}
-        # framework="flax" reads bf16 / fp16 too; everything is cast to float32 here.
-        with safe_open(str(f), framework="flax") as sf:
-            for k in sf.keys():
-                out[k] = np.asarray(sf.get_tensor(k), dtype=np.float32)
+        try:  # framework="flax" reads bf16 / fp16 too; everything is cast to float32 here.
+            with safe_open(str(f), framework="flax") as sf:
+                for k in sf.keys():
+                    out[k] = np.asarray(sf.get_tensor(k), dtype=np.float32)
+        except Exception as err:  # safetensors raises its own error types on a damaged file
+            raise WeightsError(f"{f}: not a readable safetensors file ({type(err).__name__}: {err})") from err
         return out
     if f.suffix == ".npz":
-        with np.load(f, allow_pickle=False) as z:
-            return {k: np.asarray(z[k], dtype=np.float32) for k in z.files}
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                return {k: np.asarray(z[k], dtype=np.float32) for k in z.files}
+        except (OSError, ValueError) as err:
+            raise WeightsError(f"{f}: not a readable .npz file ({err})") from err
     if f.suffix in (".pth", ".pt", ".bin"):
         raise WeightsError(f"{f} is a PyTorch pickle, which this library does not read (no torch here).\n{HOW_TO_GET}")
     raise WeightsError(f"{f}: unknown weights format {f.suffix!r} (want .safetensors, .npz or a folder)\n{HOW_TO_GET}")

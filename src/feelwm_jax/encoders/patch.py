@@ -212,12 +212,15 @@ def load(path: str | Path) -> tuple[dict, PatchConfig]:
     if not path.is_file():
         raise FileNotFoundError(f"no patch-encoder file at {path}: fit one with "
                                 "feelwm_jax.encoders.patch.fit_pca(frames, cfg) and save(path, params, cfg)")
-    with safe_open(str(path), framework="numpy") as f:
-        meta = f.metadata() or {}
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{path} is not a saved patch encoder (metadata format {meta.get('format')!r})")
-        cfg = PatchConfig(**json.loads(meta["config"]))
-        params = {k: f.get_tensor(k) for k in f.keys()}
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+            params = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as err:  # safetensors raises its own error types on a damaged file
+        raise ValueError(f"{path}: not a readable safetensors file ({type(err).__name__}: {err})") from err
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a saved patch encoder (metadata format {meta.get('format')!r})")
+    cfg = PatchConfig(**json.loads(meta["config"]))
     expected = {"mean": (cfg.patch_dim,), "proj": (cfg.patch_dim, cfg.dim)}
     got = {k: tuple(v.shape) for k, v in params.items()}
     if got != expected:
