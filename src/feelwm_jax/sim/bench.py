@@ -35,7 +35,7 @@ def _c_mujoco_rate(model, qpos0: np.ndarray, num_worlds: int, nstep: int, thread
         mujoco.mj_getState(model, d, state[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
     ctrl = np.full((num_worlds, nstep, model.nu), 3.0)
     with rollout.Rollout(nthread=threads) as r:
-        r.rollout(model, datas, state, ctrl, nstep=min(nstep, 10))  # warm-up (thread pool)
+        r.rollout(model, datas, state, ctrl[:, :10], nstep=min(nstep, 10))  # warm-up (thread pool)
         t0 = time.perf_counter()
         r.rollout(model, datas, state, ctrl, nstep=nstep)
         wall = time.perf_counter() - t0

@@ -101,8 +101,10 @@ def bilinear(grid, origin, resolution, x, y, xp=np):
 
 
 def envs_dir() -> Path:
-    """The repository's ``envs/`` data folder (robots, worlds, routes)."""
-    return Path(__file__).resolve().parents[3] / "envs"
+    """The ``envs/`` data folder (robots, worlds, routes): $FEELWM_ENVS, else the repository's."""
+    import os
+
+    return Path(os.environ.get("FEELWM_ENVS", Path(__file__).resolve().parents[3] / "envs"))
 
 
 def list_worlds() -> list[str]:
