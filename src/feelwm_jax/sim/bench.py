@@ -64,14 +64,29 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
     n_phys = control_steps * env.cfg.substeps
     actions = jnp.tile(jnp.array([0.08, 0.0, 0.02, 0.1], jnp.float32), (control_steps, w, 1))
 
-    progress(f"[bench sim] {w} worlds: env step ({control_steps} control steps = {n_phys} physics steps)")
-    env_t = time_compiled(benv.rollout, (state, actions), iters=reps)
-    steps_per_s = w * n_phys / env_t["step_s_median"]
-
-    progress(f"[bench sim] {w} worlds: raw mjx.step")
+    progress(f"[bench sim] {w} worlds: compiling the env step ({control_steps} control steps = {n_phys} physics "
+             "steps) and the raw mjx.step scan")
     data = state.data.replace(ctrl=jnp.full((w, env.mj_model.nu), 3.0))
-    raw_t = time_compiled(_raw_mjx_scan(env.mjx_model, n_phys), (data,), iters=reps)
-    raw_per_s = w * n_phys / raw_t["step_s_median"]
+    t0 = time.perf_counter()
+    env_fn = benv.rollout.lower(state, actions).compile()
+    env_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    raw_fn = _raw_mjx_scan(env.mjx_model, n_phys).lower(data).compile()
+    raw_compile = time.perf_counter() - t0
+    jax.block_until_ready(env_fn(state, actions))
+    jax.block_until_ready(raw_fn(data))
+    # Alternate the two so that a change in machine load hits both alike; medians of each.
+    env_times, raw_times = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(env_fn(state, actions))
+        env_times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(raw_fn(data))
+        raw_times.append(time.perf_counter() - t0)
+    steps_per_s = w * n_phys / float(np.median(env_times))
+    raw_per_s = w * n_phys / float(np.median(raw_times))
+    env_t, raw_t = {"compile_s": env_compile}, {"compile_s": raw_compile}
     row = {"worlds": w, "physics_steps_per_call": n_phys, "compile_s": round(env_t["compile_s"], 2),
            "steps_per_s": round(steps_per_s, 1), "raw_mjx_compile_s": round(raw_t["compile_s"], 2),
            "raw_mjx_steps_per_s": round(raw_per_s, 1), "overhead_vs_raw_mjx": round(raw_per_s / steps_per_s, 3),
@@ -91,7 +106,7 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
     return row
 
 
-def bench_sim(worlds=(1, 64, 256, 512), control_steps: int = 10, reps: int = 2, render_reps: int = 3,
+def bench_sim(worlds=(1, 64, 256, 512), control_steps: int = 10, reps: int = 3, render_reps: int = 3,
               impl: str = "warp", with_c: bool = True) -> dict:
     rows = [_bench_worlds(w, control_steps, reps, render_reps, impl, with_c) for w in worlds]
     return {"benchmark": "sim", "impl": impl, "machine": machine(), "model": "offroad husky (envs/worlds/offroad.json)",

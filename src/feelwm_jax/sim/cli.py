@@ -58,7 +58,7 @@ def register(sub, bench_sub) -> None:
     b = bench_sub.add_parser("sim", help="env step vs raw mjx.step, render frames/s, C MuJoCo")
     b.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 256, 512])
     b.add_argument("--control-steps", type=int, default=10, help="control steps (x10 physics) per timed call")
-    b.add_argument("--reps", type=int, default=2)
+    b.add_argument("--reps", type=int, default=3, help="timed calls of each (env and raw alternate)")
     b.add_argument("--impl", choices=["warp", "jax"], default="warp")
     b.add_argument("--no-c", action="store_true", help="skip the C MuJoCo reference")
     b.add_argument("--json", action="store_true", help="one-line JSON")

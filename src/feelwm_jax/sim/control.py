@@ -161,6 +161,12 @@ def rpy_from_quat(q):
     return jnp.stack([roll, pitch, yaw])
 
 
+def rotate_body_to_world(q, v):
+    """Rotate a body-frame vector into the world frame by the (w, x, y, z) quaternion q."""
+    w, u = q[0], q[1:]
+    return v + 2.0 * jnp.cross(u, jnp.cross(u, v) + w * v)
+
+
 def up_z_from_quat(q):
     """z component of the body's up axis in the world frame (1 upright, 0 on its side)."""
     x, y = q[1], q[2]

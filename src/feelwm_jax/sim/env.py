@@ -164,7 +164,10 @@ class RoughTerrainEnv:
         rpy = ctl.rpy_from_quat(sd[ids["base_quat"]:ids["base_quat"] + 4])
         wheels = jnp.stack([sd[ids[f"wheel_{w}_vel"]] for w in ("fl", "fr", "rl", "rr")])
         torques = jnp.stack([sd[ids[f"wheel_{w}_trq"]] for w in ("fl", "fr", "rl", "rr")])
-        ground = jnp.sqrt(data.qvel[0] ** 2 + data.qvel[1] ** 2)[None]  # free joint: world-frame velocity
+        # Ground speed: the horizontal part of the IMU's velocity in the world frame, so that it can be
+        # recomputed exactly from a log's orientation and body velocity (nav_msgs/Odometry).
+        vel = sd[ids["imu_vel"]:ids["imu_vel"] + 3]
+        ground = jnp.linalg.norm(ctl.rotate_body_to_world(sd[ids["base_quat"]:ids["base_quat"] + 4], vel)[:2])[None]
         return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3],
                                 sd[ids["imu_vel"]:ids["imu_vel"] + 3], rpy, wheels, torques, ground])
 
@@ -206,6 +209,7 @@ class RoughTerrainEnv:
             "yaw_integral": zero,  # the yaw-rate controller's integral state
             "ground_speed_avg": zero,  # moving average used by the stall monitor
             "arrived": jnp.zeros((), bool),  # within goal_radius of the final goal (ends the episode)
+            "substep_xyz": jnp.tile(qpos[:3], (self.cfg.substeps, 1)),  # base position at each physics step
             "episode": jnp.zeros((), jnp.int32),
         }
         metrics = {
@@ -283,12 +287,12 @@ class RoughTerrainEnv:
             failed = failed | now
             dist = dist + ground * TIMESTEP
             samples = jnp.minimum(samples + 1, window.shape[0])
-            return (data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg), None
+            return (data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg), data.qpos[:3]
 
         carry = (state.data, state.obs["proprio"], state.obs["samples"], info["failed"], info["failure_time"],
                  info["stall_timer"], info["time"], state.metrics["distance"], info["yaw_integral"],
                  info["ground_speed_avg"])
-        carry, _ = jax.lax.scan(substep, carry, None, length=cfg.substeps)
+        carry, positions = jax.lax.scan(substep, carry, None, length=cfg.substeps)
         data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
 
         route = info["route"]
@@ -303,7 +307,7 @@ class RoughTerrainEnv:
         left_map = (pose[0] < x0 + margin) | (pose[0] > x1 - margin) | (pose[1] < y0 + margin) | (pose[1] > y1 - margin)
         left_map = left_map & ~jnp.any(failed)
         done = jnp.any(failed) | timeout | arrived | left_map
-        info.update(time=t, failed=failed, failure_time=ftime, stall_timer=stall_timer,
+        info.update(substep_xyz=positions, time=t, failed=failed, failure_time=ftime, stall_timer=stall_timer,
                     route_s=s_new, command=jnp.stack([v_cmd, omega_cmd]), yaw_integral=yaw_int,
                     ground_speed_avg=ground_avg)
         m = dict(state.metrics)

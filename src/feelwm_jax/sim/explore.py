@@ -97,7 +97,8 @@ def make_drive_chunk(benv: BatchedEnv, steps: int, policy=None, render: bool = T
         log = {"action": action, "pose": state.obs["pose"], "samples": state.obs["proprio"][:, -n:],
                "failed": state.info["failed"], "failure_time": state.info["failure_time"], "done": state.done,
                "episode": state.info["episode"], "time": state.info["time"], "command": state.info["command"],
-               "route": state.info["route"], "arrived": state.info["arrived"]}
+               "route": state.info["route"], "arrived": state.info["arrived"],
+               "substep_xyz": state.info["substep_xyz"]}
         if render:
             log["rgb"], log["depth"] = env.render_batch(state.data, rc)
         return (state, pstate), log
