@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     from feelwm_jax.sim.cli import register as register_sim
 
     register_sim(sub, bsub)  # `feelwm sim` and `feelwm bench sim`
+    from feelwm_jax.data.collect import register as register_collect
+
+    register_collect(sub, bsub)  # `feelwm collect`
     return parser
 
 
