@@ -22,6 +22,17 @@ def _build_config(args):
         train = dataclasses.replace(train, batch_size=args.batch_size)
     if args.seed is not None:
         train = dataclasses.replace(train, seed=args.seed)
+    if getattr(args, "dataset", None):
+        # The proprio window's shape is the dataset's (the robot's sensors); the token shape must match the
+        # encoder it was built with, which the dataset source checks.
+        from feelwm_jax.data.dataset import DatasetError, load_manifest
+
+        try:
+            manifest = load_manifest(args.dataset)
+        except DatasetError as e:
+            raise SystemExit(f"error: {e}") from e
+        model = dataclasses.replace(model, proprio_channels=len(manifest["proprio_channels"]),
+                                    proprio_window=manifest["proprio_window"])
     return dataclasses.replace(cfg, model=model, train=train)
 
 
@@ -33,7 +44,16 @@ def _make_source(args, cfg):
 
         src = SyntheticSource(cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed)
         return src, {"kind": "synthetic", "seed": cfg.train.seed}
-    raise SystemExit("feelwm train: choose a data source (--synthetic)")
+    if args.dataset:
+        from feelwm_jax.data.dataset import DatasetError
+        from feelwm_jax.data.sampler import DatasetSource
+
+        try:
+            src = DatasetSource(args.dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed)
+        except DatasetError as e:
+            raise SystemExit(f"error: {e}") from e
+        return src, src.describe()
+    raise SystemExit("feelwm train: choose a data source (--synthetic or --dataset DS)")
 
 
 def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical: bool) -> dict:
@@ -165,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a world model and write checkpoints")
     src = t.add_mutually_exclusive_group(required=True)
     src.add_argument("--synthetic", action="store_true", help="train on the synthetic sequence source")
+    src.add_argument("--dataset", default=None, help="train on a dataset folder built by feelwm build-dataset")
     t.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
     t.add_argument("--variant", choices=sorted(VARIANTS), default="full")
     t.add_argument("--steps", type=int, required=True, help="total optimizer steps of the run")
@@ -210,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     from feelwm_jax.sim.cli import register as register_sim
 
     register_sim(sub, bsub)  # `feelwm sim` and `feelwm bench sim`
+    from feelwm_jax.data.cli_dataset import register as register_dataset
+
+    register_dataset(sub)  # `feelwm build-dataset`
     from feelwm_jax.data.collect import register as register_collect
 
     register_collect(sub, bsub)  # `feelwm collect`
