@@ -299,7 +299,7 @@ class RoughTerrainEnv:
         pose = self.pose(data)
         s_new, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], pose[:2])
         reward = s_new - info["route_s"]
-        timeout = t >= cfg.episode_seconds - 1e-6
+        timeout = t >= cfg.episode_seconds - 0.5 * TIMESTEP  # half a step: the float32 clock drifts
         final_goal = self.goal_points[route, self.goal_counts[route] - 1]
         arrived = (jnp.sqrt(jnp.sum((pose[:2] - final_goal) ** 2)) < cfg.goal_radius) & ~jnp.any(failed)
         x0, x1, y0, y1 = self._extent
@@ -349,7 +349,9 @@ class RoughTerrainEnv:
         rgb = jax.vmap(lambda x: mjx.get_rgb(rcp, 0, x))(rgb)
         depth = jax.vmap(lambda x: mjx.get_depth(rcp, 0, x, self.cfg.camera_zfar))(depth)
         rgb_u8 = jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
-        return rgb_u8, depth[..., 0] * self.cfg.camera_zfar
+        depth = depth[..., 0] * self.cfg.camera_zfar
+        # The renderer gives 0 where a ray hits nothing (the sky): that is "beyond zfar", not "at the lens".
+        return rgb_u8, jnp.where(depth <= 0.0, self.cfg.camera_zfar, depth)
 
 
 class BatchedEnv:
