@@ -7,6 +7,8 @@ a route (rendered by the simulator, or ``synthetic_frames``), for each goal fram
 
 - near frames: other frames within ``near_m`` metres of g's position and ``near_yaw`` rad of its heading;
 - far frames: frames more than ``far_m`` metres from it (frames in between are left out);
+- with ``groups`` (which drive each frame is from, for routes driven several times), near frames
+  must come from another drive than the goal: the goal image was recorded on an earlier drive;
 - pair accuracy: the fraction of (near, far) pairs whose near frame scores higher (ties count half),
   averaged over all pairs of all goals (an AUC);
 - retrieval accuracy: the fraction of goals whose best-scoring near-or-far frame is a near one.
@@ -33,17 +35,22 @@ def _wrap(angle: np.ndarray) -> np.ndarray:
 
 
 def ranking_counts(tokens: np.ndarray, poses: np.ndarray, goal_indices, near_m: float = 1.0,
-                   far_m: float = 4.0, near_yaw: float = 0.35) -> dict:
-    """Pair wins / pairs and retrievals / goals for one route. tokens [T, N, E], poses [T, 3] (x, y, yaw)."""
+                   far_m: float = 4.0, near_yaw: float = 0.35, groups: np.ndarray | None = None) -> dict:
+    """Pair wins / pairs and retrievals / goals for one route. tokens [T, N, E], poses [T, 3] (x, y, yaw),
+    groups [T] (optional: near frames must be from another group than the goal)."""
     tokens, poses = np.asarray(tokens, np.float32), np.asarray(poses, np.float64)
     if tokens.ndim != 3 or poses.shape != (tokens.shape[0], 3):
         raise ValueError(f"need tokens [T, N, E] and poses [T, 3], got {tokens.shape} and {poses.shape}")
+    if groups is not None and np.shape(groups) != (tokens.shape[0],):
+        raise ValueError(f"groups must be [T] = [{tokens.shape[0]}], got {np.shape(groups)}")
     sims = np.asarray(jax.vmap(lambda g: goal_similarity(tokens, g))(tokens[np.asarray(goal_indices)]))
     wins = pairs = hits = goals = 0.0
     for row, g in zip(sims, goal_indices, strict=True):
         dist = np.linalg.norm(poses[:, :2] - poses[g, :2], axis=1)
         near = (dist < near_m) & (np.abs(_wrap(poses[:, 2] - poses[g, 2])) < near_yaw)
         near[g] = False
+        if groups is not None:
+            near &= groups != groups[g]
         far = dist > far_m
         if not near.any() or not far.any():
             continue
@@ -78,17 +85,23 @@ def goal_indices(num_frames: int, every: int = 8, skip: int = 4) -> list[int]:
     return list(range(skip, num_frames - skip, every))
 
 
-def evaluate(encode, params, routes, every: int = 8, batch: int = 256, **kwargs) -> dict:
-    """Ranking of one encoder over routes [(images [T, H, W, C] as ``encode`` takes them, poses [T, 3])].
-
-    Returns the pooled accuracies (``summarize``) and ``per_route`` pair accuracies. Feed it simulator
-    renders (``encoders.prepare`` of rgb + depth along a recorded route) as well as synthetic frames.
-    """
+def route_counts(encode, params, routes, every: int = 8, batch: int = 256, **kwargs) -> list[dict]:
+    """``ranking_counts`` of one encoder per route [(images [T, H, W, C] as ``encode`` takes them,
+    poses [T, 3]) or (images, poses, groups [T])]; goals every ``every``-th frame."""
     fn = jax.jit(encode)
     counts = []
-    for images, poses in routes:
+    for images, poses, *groups in routes:
         tokens = np.concatenate([np.asarray(fn(params, images[i:i + batch])) for i in range(0, len(images), batch)])
-        counts.append(ranking_counts(tokens, poses, goal_indices(len(poses), every), **kwargs))
+        counts.append(ranking_counts(tokens, poses, goal_indices(len(poses), every), groups=(groups or [None])[0],
+                                     **kwargs))
+    return counts
+
+
+def evaluate(encode, params, routes, every: int = 8, batch: int = 256, **kwargs) -> dict:
+    """Ranking of one encoder over routes (as ``route_counts`` takes them): the pooled accuracies
+    (``summarize``) and ``per_route`` pair accuracies. Feed it simulator renders
+    (``rendered_routes.ranking_inputs``) as well as synthetic frames."""
+    counts = route_counts(encode, params, routes, every, batch, **kwargs)
     out = summarize(counts)
     out["per_route"] = [c["wins"] / c["pairs"] if c["pairs"] else None for c in counts]
     return out
