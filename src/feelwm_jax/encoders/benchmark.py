@@ -3,12 +3,14 @@
 ``bench_encoders`` prints as one JSON object through ``feelwm bench encoders``: DINOv2 at random init
 per architecture and input size (and its achieved GFLOP/s against a matmul timed in the same process),
 the patch encoders at 64 x 64 RGB-D per batch size, the host-side preprocessing, and
-``compare_patch_encoders``: the ranking accuracy of every cheap candidate on synthetic routes, with each
-candidate's paired difference to the best one (what chose ``encoders.DEFAULT_CPU``).
+``compare_patch_encoders``: the ranking accuracy of every cheap candidate on synthetic routes and (with
+``rendered``) on simulator frames along the routes (``rendered_ranking``), with each candidate's paired
+difference to the best one (the rendered one is what chose ``encoders.DEFAULT_CPU``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -94,17 +96,37 @@ def synthetic_routes(seeds, cfg: synthetic_frames.SceneConfig | None = None):
     return out
 
 
-def compare_patch_encoders(eval_routes, fit_frames: np.ndarray, sizes: dict = PRESET_SIZES) -> dict:
+def _choice(table: list[dict], best: str) -> str:
+    """The rule that picks the CPU default: the highest pair accuracy, unless the best training-free
+    candidate is within one paired standard error of it."""
+    if next(r for r in table if r["encoder"] == best)["training_free"]:
+        return best
+    free = max((r for r in table if r["training_free"]), key=lambda r: r["pair_accuracy"])
+    return free["encoder"] if -free["diff_vs_best"] <= (free["diff_se"] or 0.0) else best
+
+
+def compare_patch_encoders(folds, sizes: dict = PRESET_SIZES, **ranking_kwargs) -> dict:
     """Ranking accuracy of every patch-encoder kind per preset size, and each one's paired difference
-    (mean and standard error over routes) to the best kind at that size."""
+    (mean and standard error over routes) to the best kind at that size.
+
+    ``folds``: [(eval routes, fit frames [T, S, S, 4])]: the fitted kinds are fitted once per fold on its
+    fit frames and evaluated on its routes; the counts of all folds are pooled.
+    """
     out = {}
     for preset, (grid, dim) in sizes.items():
         rows = {}
         for kind in patch.KINDS:
             cfg = patch.PatchConfig(kind=kind, grid=grid, dim=dim)
-            params = patch.fit_pca(fit_frames, cfg) if kind in patch.FITTED else patch.init_params(cfg)
-            res = ranking.evaluate(lambda p, x, cfg=cfg: patch.encode(p, x, cfg), params, eval_routes)
+            counts = []
+            for eval_routes, fit_frames in folds:
+                params = patch.fit_pca(fit_frames, cfg) if kind in patch.FITTED else patch.init_params(cfg)
+                counts += ranking.route_counts(lambda p, x, cfg=cfg: patch.encode(p, x, cfg), params, eval_routes,
+                                               **ranking_kwargs)
+            res = ranking.summarize(counts)
+            res["per_route"] = [c["wins"] / c["pairs"] for c in counts if c["pairs"]]  # same routes for all kinds
             rows[f"patch_{kind}"] = res
+            progress(f"ranking {preset} patch_{kind}: pair {res['pair_accuracy']:.3f} "
+                     f"retrieval {res['retrieval_accuracy']:.3f}")
         best = max(rows, key=lambda k: rows[k]["pair_accuracy"])
         table = []
         for name, res in rows.items():
@@ -116,10 +138,8 @@ def compare_patch_encoders(eval_routes, fit_frames: np.ndarray, sizes: dict = PR
                           "route_std": round(float(np.std(res["per_route"])), 4),
                           "diff_vs_best": round(float(diff.mean()), 4), "diff_se": None if se is None else round(se, 4),
                           "routes_better_than_best": int(np.sum(diff > 0))})
-            progress(f"ranking {preset} {name}: pair {res['pair_accuracy']:.3f} "
-                     f"retrieval {res['retrieval_accuracy']:.3f}")
-        out[preset] = {"grid": grid, "dim": dim, "best": best, "goals": rows[best]["goals"],
-                       "pairs": rows[best]["pairs"], "candidates": table}
+        out[preset] = {"grid": grid, "dim": dim, "best": best, "choice": _choice(table, best),
+                       "goals": rows[best]["goals"], "pairs": rows[best]["pairs"], "candidates": table}
     return out
 
 
@@ -133,14 +153,48 @@ def _baselines(eval_routes) -> dict:
     return {"constant_tokens": round(blind["pair_accuracy"], 4), "frame_mean_rgbd": round(mean["pair_accuracy"], 4)}
 
 
+def rendered_ranking(cfg=None) -> dict:
+    """The same comparison on simulator frames (``rendered_routes``), leave-one-route-out: the fitted
+    kinds are fitted on the other routes' frames (every 2nd frame) and evaluated on this route's
+    segments. Near frames must come from another drive than the goal (``ranking`` groups)."""
+    from feelwm_jax.encoders import rendered_routes
+
+    cfg = cfg or rendered_routes.DriveConfig(routes=("forest", "hill", "park"), seconds=22.0)
+    t0 = time.perf_counter()
+    segments = rendered_routes.drive_reference(cfg, log=progress)
+    drive_s = time.perf_counter() - t0
+    names = list(dict.fromkeys(s.route for s in segments))
+    if len(names) < 2:
+        raise ValueError("the leave-one-route-out fit needs segments on at least two routes")
+    folds = []
+    for name in names:
+        evals = rendered_routes.ranking_inputs([s for s in segments if s.route == name], cross_drive=True)
+        fit = rendered_routes.ranking_inputs([s for s in segments if s.route != name], every=2)
+        folds.append((evals, np.concatenate([x for x, _ in fit])))
+    all_eval = [r for evals, _ in folds for r in evals]
+    return {
+        "frames": "sim RoughTerrainEnv camera, 64x64 RGB-D, reference-line follower (rendered_routes.drive_reference)",
+        "drive": {**dataclasses.asdict(cfg), "wall_s": round(drive_s, 1)},
+        "fit": "leave-one-route-out: fitted kinds fitted on every 2nd frame of the other routes",
+        "near": "other drives only (cross_drive)",
+        "segments": [{"route": s.route, "start_s": s.start_s, "frames": len(s.poses), "ended": list(s.ended)}
+                     for s in segments],
+        "frames_total": int(sum(len(s.poses) for s in segments)),
+        "near_m": 1.0, "far_m": 4.0, **compare_patch_encoders(folds),
+        "baselines": _baselines(all_eval),
+    }
+
+
 def bench_encoders(dino_archs=("vits14", "vitb14"), dino_sizes=(224, 112), dino_batch: int = 8,
-                   patch_batches=(1, 64, 256), iters: int = 5, ranking_routes: int = 12) -> dict:
-    peak = matmul_peak_gflops()
-    result = {"benchmark": "encoders", "machine": machine(), "peak_gflops": round(peak, 2),
-              "default_cpu_encoder": encoders.DEFAULT_CPU}
-    result["patch"] = bench_patch(list(patch_batches), iters)
-    result["preprocess"] = bench_preprocess()
-    result["dinov2"] = bench_dinov2(list(dino_archs), list(dino_sizes), dino_batch, iters, peak)
+                   patch_batches=(1, 64, 256), iters: int = 5, ranking_routes: int = 12, throughput: bool = True,
+                   rendered: bool = False) -> dict:
+    result = {"benchmark": "encoders", "machine": machine(), "default_cpu_encoder": encoders.DEFAULT_CPU}
+    if throughput:
+        peak = matmul_peak_gflops()
+        result["peak_gflops"] = round(peak, 2)
+        result["patch"] = bench_patch(list(patch_batches), iters)
+        result["preprocess"] = bench_preprocess()
+        result["dinov2"] = bench_dinov2(list(dino_archs), list(dino_sizes), dino_batch, iters, peak)
     if ranking_routes:
         progress(f"rendering {ranking_routes} + {len(FIT_SEEDS)} synthetic routes")
         t0 = time.perf_counter()
@@ -150,7 +204,9 @@ def bench_encoders(dino_archs=("vits14", "vitb14"), dino_sizes=(224, 112), dino_
         result["ranking"] = {
             "frames": "synthetic_frames.synthetic_route, 64x64 RGB-D, seeds 0..n-1 (fitted kinds: seeds 100-102)",
             "routes": ranking_routes, "frames_per_route": len(eval_routes[0][1]),
-            "near_m": 1.0, "far_m": 4.0, **compare_patch_encoders(eval_routes, fit_frames),
+            "near_m": 1.0, "far_m": 4.0, **compare_patch_encoders([(eval_routes, fit_frames)]),
             "baselines": _baselines(eval_routes),
         }
+    if rendered:
+        result["ranking_rendered"] = rendered_ranking()
     return result

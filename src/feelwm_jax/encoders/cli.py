@@ -136,7 +136,8 @@ def cmd_bench_encoders(args) -> int:
     from feelwm_jax.encoders.benchmark import bench_encoders
 
     result = bench_encoders(dino_archs=args.dino, dino_sizes=args.dino_sizes, dino_batch=args.dino_batch,
-                            patch_batches=args.patch_batches, iters=args.iters, ranking_routes=args.ranking_routes)
+                            patch_batches=args.patch_batches, iters=args.iters, ranking_routes=args.ranking_routes,
+                            throughput=not args.ranking_only, rendered=args.rendered)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
 
@@ -165,5 +166,8 @@ def register(sub, bench_sub) -> None:
     b.add_argument("--patch-batches", type=int, nargs="*", default=[1, 64, 256])
     b.add_argument("--iters", type=int, default=5, help="timed steady-state calls per entry")
     b.add_argument("--ranking-routes", type=int, default=12, help="synthetic routes for the ranking (0: skip)")
+    b.add_argument("--rendered", action="store_true",
+                   help="also the ranking on simulator frames along the three routes (~6 min on 2 CPU cores)")
+    b.add_argument("--ranking-only", action="store_true", help="skip the images/s measurements")
     b.add_argument("--json", action="store_true", help="one-line JSON")
     b.set_defaults(func=cmd_bench_encoders)
