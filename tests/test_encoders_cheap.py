@@ -1,9 +1,8 @@
 """The cheap frozen patch encoders, the goal-ranking measurement, the synthetic frames and the registry.
 
 The ranking test is the property the CPU default was chosen by: on RGB-D frames along a route, goal
-similarity ranks frames taken near the goal pose above frames taken far from it. The frames are
-procedural (``synthetic_frames``) while the simulator issue is open; ``ranking.evaluate`` takes
-rendered frames the same way.
+similarity ranks frames taken near the goal pose above frames taken far from it. The frames here are
+procedural (``synthetic_frames``); ``test_encoders_rendered`` checks it on simulator frames.
 """
 
 import json
@@ -29,23 +28,22 @@ def routes():
 
 
 @pytest.fixture(scope="module")
-def default_encoder(routes, tmp_path_factory):
-    """The CPU default fitted on the fit route and saved, as the dataset builder would keep it."""
+def fitted_encoder(routes, tmp_path_factory):
+    """patch_pca_white fitted on the fit route and saved, as the dataset builder would keep it."""
     path = tmp_path_factory.mktemp("pca") / "encoder.safetensors"
-    kind = encoders.DEFAULT_CPU.removeprefix("patch_")
-    cfg = patch.PatchConfig(kind=kind, **encoders.options_for(config.cpu().model))
+    cfg = patch.PatchConfig(kind="pca_white", **encoders.options_for(config.cpu().model))
     patch.save(path, patch.fit_pca(routes[1], cfg), cfg)
-    return encoders.load(encoders.DEFAULT_CPU, path), path
+    return encoders.load("patch_pca_white", path), path
 
 
-def test_default_encoder_ranks_near_frames_above_far_ones(routes, default_encoder):
+def test_default_encoder_ranks_near_frames_above_far_ones(routes):
     eval_routes, _ = routes
-    enc, _ = default_encoder
+    enc = encoders.load(encoders.DEFAULT_CPU, **encoders.options_for(config.cpu().model))
     encoders.check_matches(enc.spec, config.cpu().model)  # 16 tokens x 64, the cpu preset
     result = ranking.evaluate(enc.encode, enc.params, eval_routes)
     assert result["goals"] >= 30
-    # Measured 0.94 over 12 routes (benchmarks/README.md); input-blind tokens score 0.5, the frame's
-    # mean colour and depth alone (no layout) 0.6.
+    # patch_dct measured 0.905 over 12 routes (benchmarks/README.md); input-blind tokens score 0.5, the
+    # frame's mean colour and depth alone (no layout) 0.65.
     assert result["pair_accuracy"] > 0.85, result
     assert result["retrieval_accuracy"] > 0.85, result
     blind = ranking.evaluate(lambda p, x: jnp.ones((x.shape[0], 16, 64)), {}, eval_routes)
@@ -102,9 +100,9 @@ def test_patch_encoders_known_answers_layout_and_sizes():
         encoders.load("patch_sift")
 
 
-def test_pca_fit_is_deterministic_and_round_trips(routes, default_encoder, tmp_path):
+def test_pca_fit_is_deterministic_and_round_trips(routes, fitted_encoder, tmp_path):
     _, fit_frames = routes
-    enc, path = default_encoder
+    enc, path = fitted_encoder
     cfg = patch.PatchConfig(kind="pca_white", grid=4, dim=64)
     again = patch.fit_pca(fit_frames, cfg)
     np.testing.assert_array_equal(np.asarray(again["proj"]), np.asarray(enc.params["proj"]))
@@ -151,12 +149,12 @@ def test_cli_encode_patch_encoders(routes, tmp_path, capsys):
     np.save(tmp_path / "rgbd.npy", np.concatenate([rgb[0] / 255.0, depth[0][..., None]], -1).astype(np.float32))
     out = tmp_path / "tokens.npy"
     weights = tmp_path / "pca.safetensors"
-    # Fit the default on these frames, save it, encode them (reversed order kept).
-    args = ["encode", "--encoder", encoders.DEFAULT_CPU, "--weights", str(weights), "--out", str(out)]
+    # Fit patch_pca_white on these frames, save it, encode them (reversed order kept).
+    args = ["encode", "--encoder", "patch_pca_white", "--weights", str(weights), "--out", str(out)]
     assert main(args + ["--fit", "--images", *paths[::-1], "--depth", *depths[::-1]]) == 0
     spec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert spec["tokens_per_frame"] == 16 and spec["token_dim"] == 64 and spec["channels"] == "rgbd"
-    enc = encoders.load(encoders.DEFAULT_CPU, weights)
+    enc = encoders.load("patch_pca_white", weights)
     expected = enc.encode(enc.params, preprocess.rgbd_frames(rgb[::-1], depth[::-1], 64))
     np.testing.assert_allclose(np.load(out), expected, rtol=1e-4, atol=1e-3)  # 3 frames: rank-deficient fit
     # Training-free, tiny size, an RGB-D .npy image: the same tokens as the PNG + depth pair.

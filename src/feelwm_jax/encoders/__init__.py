@@ -10,9 +10,10 @@ Names:
 - ``dinov2`` (architecture read from the weights), ``dinov2_vit{s,b,l,g}14`` and ``..._reg`` (checked
   against the weights): DINOv2 final-norm patch tokens, 256 x 768 for ViT-B/14 at 224 px. Weights are
   required and local (``dinov2_weights.HOW_TO_GET``).
-- ``patch_pca_white`` (the CPU default, ``DEFAULT_CPU``), ``patch_pca``: per-patch PCA of RGB-D pixels,
-  fitted once on collected frames (``patch.fit_pca`` or ``feelwm encode --fit``) and loaded from that file.
-- ``patch_dct``, ``patch_pool``, ``patch_randproj``: training-free per-patch maps (no weights).
+- ``patch_dct`` (the CPU default, ``DEFAULT_CPU``), ``patch_pool``, ``patch_randproj``: training-free
+  per-patch maps (no weights).
+- ``patch_pca_white``, ``patch_pca``: per-patch PCA of RGB-D pixels, fitted once on collected frames
+  (``patch.fit_pca`` or ``feelwm encode --fit``) and loaded from that file.
 
 ``benchmarks/README.md`` has the goal-ranking accuracy that chose the default.
 """
@@ -30,8 +31,9 @@ import numpy as np
 from feelwm_jax.encoders import dinov2, dinov2_weights, patch, preprocess
 from feelwm_jax.encoders.dinov2_weights import HOW_TO_GET, WeightsError
 
-# Chosen by the goal-ranking measurement on 64x64 RGB-D frames (benchmarks/README.md).
-DEFAULT_CPU = "patch_pca_white"
+# Chosen by the goal-ranking measurement on rendered 64x64 RGB-D frames along the routes
+# (benchmarks/README.md; on the earlier procedural frames patch_pca_white had led).
+DEFAULT_CPU = "patch_dct"
 DINOV2_SIZE = 224
 
 _DINO_NAMES = {"dinov2": None} | {

@@ -145,8 +145,8 @@ def cmd_bench_encoders(args) -> int:
 def register(sub, bench_sub) -> None:
     """Add ``encode`` to the top-level subparsers and ``encoders`` to ``bench``'s."""
     e = sub.add_parser("encode", help="encode images into frozen-encoder patch tokens (.npy)")
-    e.add_argument("--encoder", required=True, help="dinov2, dinov2_vit{s,b,l,g}14[_reg], patch_pca_white (CPU "
-                                                    "default), patch_pca, patch_dct, patch_pool, patch_randproj")
+    e.add_argument("--encoder", required=True, help="dinov2, dinov2_vit{s,b,l,g}14[_reg], patch_dct (CPU "
+                                                    "default), patch_pool, patch_randproj, patch_pca_white, patch_pca")
     e.add_argument("--weights", default=None, help="local weights (DINOv2 checkpoint, fitted patch encoder)")
     e.add_argument("--images", nargs="+", required=True, help="PNG/JPEG or .npy frames, encoded in this order")
     e.add_argument("--depth", nargs="+", default=None, help="depth per image: .npy metres or 16-bit PNG mm")
