@@ -1,0 +1,208 @@
+"""Closed-loop navigation metrics (the paper's Table 2) and the goal-advance rule.
+
+Per episode (:func:`episode_metrics`):
+
+* ``success`` -- the robot came within ``success_radius`` (strictly less, as the env's ``arrived``) of the
+  route's final goal at some logged pose, no failure happened at or before that time, and that time is
+  within the route's ``time_limit_s``.
+* ``progress`` -- % of the route's reference length: every logged (x, y) is projected on the reference
+  polyline (closest point), the furthest arc length reached is divided by the line's length; capped at 100.
+* ``roughness`` -- realized roughness: population std (ddof 0) of vertical acceleration ``acc_z`` (m/s^2)
+  over the episode's 100 Hz samples.
+* ``yaw_vibration`` -- mean absolute heading rate (rad/s) from the logged poses: yaw is unwrapped, then
+  ``mean(|diff(yaw)|) / dt``, so a wrap through +-pi is no spike.
+* one boolean per failure kind in ``FAILURES`` (rollover, collision, stall, diverged), plus ``failure``
+  (any), ``time_to_goal`` (s, or None when not successful) and ``duration`` (s, time of the last pose).
+
+Time convention: pose ``i`` is at time ``t0 + i * dt`` (``t0 = 0``: pose 0 is the start pose; pass
+``t0 = dt`` when only post-step poses are logged). Failure times are in the same clock (the env's
+``failure_time``).
+
+Aggregation (:func:`aggregate`): rates (success and each failure kind) get a 95 % Wilson score interval;
+continuous means (progress, roughness, yaw vibration, duration, and time to goal over the successful
+episodes) get a 95 % Student-t interval ``mean +- t_{0.975, n-1} * s / sqrt(n)`` (s with ddof 1).
+
+Goal advance (:func:`advance_goal`): at most ONE goal per call. When the privileged (x, y) is strictly
+within ``radius`` of the current goal and that goal is not the last, the index moves to the next goal;
+the last goal is never passed. Called once per control step, a robot that is already inside the next
+goal's radius advances again on the following step (0.1 s later). Works on numpy and on jax arrays
+(inside ``jit``/``vmap``/``lax.scan``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from feelwm_jax.sim.env import FAILURES
+
+Z95 = 1.959963984540054  # standard normal 0.975 quantile
+
+RATE_METRICS = ("success", "failure", *FAILURES)
+CONTINUOUS_METRICS = ("progress", "roughness", "yaw_vibration", "duration")
+
+
+# ------------------------------------------------------------------------------------------- per episode
+
+
+def _polyline_arclength(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Arc length of the closest point on polyline ``ref`` [K, 2] for each point of ``pts`` [T, 2]."""
+    a, b = ref[:-1], ref[1:]
+    d = b - a
+    seg_len = np.hypot(d[:, 0], d[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    rel = pts[:, None, :] - a[None]  # [T, K-1, 2]
+    t = np.clip(np.sum(rel * d[None], -1) / np.maximum(seg_len**2, 1e-12)[None], 0.0, 1.0)
+    proj = a[None] + t[..., None] * d[None]
+    dist = np.linalg.norm(proj - pts[:, None, :], axis=-1)
+    i = np.argmin(dist, axis=1)
+    rows = np.arange(len(pts))
+    return cum[i] + t[rows, i] * seg_len[i]
+
+
+def _failure_times(failures) -> dict[str, float | None]:
+    """Earliest time per failure kind, from a dict kind -> time/None or an iterable of (kind, time)."""
+    out: dict[str, float | None] = {f: None for f in FAILURES}
+    if failures is None:
+        return out
+    items = failures.items() if isinstance(failures, Mapping) else failures
+    for kind, t in items:
+        if kind not in out:
+            raise ValueError(f"unknown failure kind {kind!r}; valid: {', '.join(FAILURES)}")
+        if t is None:
+            continue
+        t = float(t)
+        if t < 0:  # the env's failure_time uses -1 for "did not happen"
+            continue
+        out[kind] = t if out[kind] is None else min(out[kind], t)
+    return out
+
+
+def _get(route, key):
+    return route[key] if isinstance(route, Mapping) else getattr(route, key)
+
+
+def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success_radius: float = 1.0,
+                    t0: float = 0.0) -> dict:
+    """Metrics of one episode.
+
+    poses: [T, 6+] (x, y, z, roll, pitch, yaw, ...) or [T, 3] (x, y, yaw) at the control rate ``dt``.
+    acc_z: [S] vertical acceleration at 100 Hz. route: a :class:`~feelwm_jax.sim.routes.Route` or any
+    object/mapping with ``reference`` [K, 2], ``goals`` [G, 2] and ``time_limit_s``. failures: dict kind ->
+    time (s) or None, or a list of (kind, time) pairs; kinds from ``FAILURES``.
+    """
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 2 or poses.shape[0] < 1 or poses.shape[1] in (4, 5) or poses.shape[1] < 3:
+        raise ValueError(f"poses must be [T, 3] (x, y, yaw) or [T, >=6] (x, y, z, roll, pitch, yaw), "
+                         f"got shape {poses.shape}")
+    yaw = poses[:, 2] if poses.shape[1] == 3 else poses[:, 5]
+    xy = poses[:, :2]
+    acc_z = np.asarray(acc_z, np.float64).reshape(-1)
+    ref = np.asarray(_get(route, "reference"), np.float64)
+    goals = np.asarray(_get(route, "goals"), np.float64)
+    time_limit = float(_get(route, "time_limit_s"))
+    times = t0 + dt * np.arange(len(poses))
+
+    # progress
+    length = float(np.hypot(*np.diff(ref, axis=0).T).sum())
+    s = _polyline_arclength(ref, xy)
+    progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 else 0.0
+
+    # failures and success
+    ftimes = _failure_times(failures)
+    first_failure = min((t for t in ftimes.values() if t is not None), default=math.inf)
+    dist = np.linalg.norm(xy - goals[-1], axis=1)
+    ok = (dist < success_radius) & (times < first_failure) & (times <= time_limit + 1e-9)
+    success = bool(ok.any())
+    time_to_goal = float(times[np.argmax(ok)]) if success else None
+
+    # ride quality
+    roughness = float(np.std(acc_z)) if acc_z.size else float("nan")
+    yaw_u = np.unwrap(yaw)
+    yaw_vibration = float(np.mean(np.abs(np.diff(yaw_u))) / dt) if len(yaw_u) > 1 else 0.0
+
+    out = {"success": success, "progress": progress, "roughness": roughness, "yaw_vibration": yaw_vibration}
+    out.update({f: ftimes[f] is not None for f in FAILURES})
+    out["failure"] = any(out[f] for f in FAILURES)
+    out["time_to_goal"] = time_to_goal
+    out["duration"] = float(times[-1])
+    return out
+
+
+# ------------------------------------------------------------------------------------------- aggregation
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for k successes out of n (95 % by default)."""
+    if n <= 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def t_interval(values: Sequence[float], conf: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): Student-t interval of the mean; degenerate (mean, mean) with one value."""
+    x = np.asarray(values, np.float64)
+    if x.size == 0:
+        return (float("nan"), float("nan"), float("nan"))
+    m = float(x.mean())
+    if x.size == 1:
+        return (m, m, m)
+    half = float(stats.t.ppf(0.5 + conf / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return (m, m - half, m + half)
+
+
+def aggregate(episodes: Iterable[Mapping]) -> dict:
+    """Mean and 95 % interval of every metric over episodes.
+
+    Returns ``{"n": N, METRIC: {"mean", "low", "high", "n", "method"}}``; rates (``RATE_METRICS``) are
+    fractions in [0, 1] with Wilson intervals, continuous metrics use t-intervals; ``time_to_goal`` is over
+    the successful episodes only (its ``n`` says how many).
+    """
+    eps = list(episodes)
+    n = len(eps)
+    out: dict = {"n": n}
+    for key in RATE_METRICS:
+        k = sum(bool(e[key]) for e in eps)
+        lo, hi = wilson_interval(k, n)
+        out[key] = {"mean": k / n if n else float("nan"), "low": lo, "high": hi, "n": n, "method": "wilson"}
+    for key in (*CONTINUOUS_METRICS, "time_to_goal"):
+        vals = [float(e[key]) for e in eps if e.get(key) is not None]
+        m, lo, hi = t_interval(vals)
+        out[key] = {"mean": m, "low": lo, "high": hi, "n": len(vals), "method": "t"}
+    return out
+
+
+# ------------------------------------------------------------------------------------------- goal advance
+
+
+def _is_jax(*xs) -> bool:
+    import jax
+
+    return any(isinstance(x, jax.Array) for x in xs)
+
+
+def advance_goal(goal_index, position_xy, goals, n_goals, radius):
+    """The next goal index: ``goal_index + 1`` when ``position_xy`` is strictly within ``radius`` of
+    ``goals[goal_index]`` and that is not goal ``n_goals - 1``; else unchanged. One goal per call.
+
+    goals: [G, 2], possibly padded past ``n_goals``. numpy inputs give numpy results; any jax input
+    (including tracers under jit/vmap) gives a jax result.
+    """
+    if _is_jax(goal_index, position_xy, goals, n_goals, radius):
+        import jax.numpy as xp
+    else:
+        xp = np
+    goals = xp.asarray(goals)
+    last = xp.asarray(n_goals) - 1
+    idx = xp.clip(xp.asarray(goal_index), 0, last)
+    g = goals[idx]
+    d2 = xp.sum((xp.asarray(position_xy) - g) ** 2, axis=-1)
+    inside = d2 < xp.asarray(radius) ** 2
+    return xp.where(inside & (idx < last), idx + 1, idx)
