@@ -41,6 +41,7 @@ def test_exploratory_actions_are_finite_and_within_limits():
 
     env = RoughTerrainEnv(EnvConfig(start="forest"), num_worlds=3)
     state = BatchedEnv(env).reset_keys(jax.random.key(0))
+    state.info["time"] = state.info["time"] + 1.0  # mid-episode: a zero episode time starts a new segment
     pstate = init_policy_batch(jax.random.key(1), 3)
     act = jax.jit(jax.vmap(lambda p, s: explore_action(env, ExploreConfig(), p, s)))
     speeds = []

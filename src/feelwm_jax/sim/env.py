@@ -223,8 +223,10 @@ class RoughTerrainEnv:
         }
         return State(data, obs, zero, jnp.zeros((), bool), metrics, info)
 
-    def _reset_if_done(self, state: State) -> State:
-        """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over."""
+    def reset_done(self, state: State) -> State:
+        """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over.
+        ``step`` does this first; a policy that must see the new episode's first state calls it before acting
+        (a no-op for worlds that are not done)."""
         key, sub = jax.random.split(state.info["key"])
         fresh = self.reset(sub)
         fresh.info["key"] = key
@@ -249,7 +251,7 @@ class RoughTerrainEnv:
         from mujoco import mjx
 
         cfg = self.cfg
-        state = self._reset_if_done(state)
+        state = self.reset_done(state)
         action, bad = ctl.sanitize_action(jnp.asarray(action, jnp.float32), cfg.control)
         v_cmd, omega_cmd = ctl.pose_change_to_twist(action, cfg.control)
         info = dict(state.info)

@@ -42,7 +42,7 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     """One world's next action (dx, dy, dpsi, dt) and policy state."""
     dt = env.cfg.control_dt
     key, k_mode, k_len, k_speed, k_h, k_s = jax.random.split(pstate["key"], 6)
-    new_segment = (pstate["timer"] <= 0.0) | state.done
+    new_segment = (pstate["timer"] <= 0.0) | (state.info["time"] <= 0.0)  # timer ran out, or a new episode
     mode = jnp.where(new_segment, jax.random.choice(k_mode, 3, p=jnp.asarray(cfg.mode_probs)), pstate["mode"])
     timer = jnp.where(new_segment, jax.random.uniform(k_len, (), minval=cfg.segment_seconds[0],
                                                       maxval=cfg.segment_seconds[1]), pstate["timer"]) - dt
@@ -92,6 +92,8 @@ def make_drive_chunk(benv: BatchedEnv, steps: int, policy=None, render: bool = T
 
     def body(carry, _):
         state, pstate = carry
+        # Reset finished worlds first, so the first action of an episode is chosen from its own start.
+        state = jax.vmap(env.reset_done)(state)
         action, pstate = jax.vmap(policy)(pstate, state)
         state = jax.vmap(env.step)(state, action)
         log = {"action": action, "pose": state.obs["pose"], "samples": state.obs["proprio"][:, -n:],
