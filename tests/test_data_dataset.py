@@ -199,3 +199,10 @@ def test_train_cli_runs_on_the_dataset(dataset, tmp_path, capsys):
     assert rc == 0
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["steps"] == 3 and np.isfinite(summary["final_loss"])
+
+
+def test_failed_build_leaves_nothing_behind(dataset, tmp_path):
+    episodes = dataset[1]["source"]
+    with pytest.raises(ValueError, match="unknown encoder"):
+        build_dataset(episodes, tmp_path / "ds", "no_such_encoder", log=lambda m: None)
+    assert not (tmp_path / "ds").exists() and not (tmp_path / "ds.partial").exists()

@@ -167,89 +167,94 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    options = dict(encoder_options or {})
-    fitted_here = encoder_name.removeprefix("patch_") in patch.FITTED and weights is None
-    if fitted_here:
-        # Fitted once on this dataset's training frames, then frozen and stored with the dataset.
-        _fit_patch_encoder(encoder_name, files, options, val_fraction, split_seed, tmp / "encoder.npz",
-                           max_fit_frames, log)
-        encoder = encoders.load(encoder_name, tmp / "encoder.npz")
-    else:
-        encoder = encoders.load(encoder_name, weights, **options)
-    min_frames = context_frames + 1
-    kept: list[EpisodeArrays] = []
-    skipped = []
-    t0 = time.perf_counter()
-    for i, path in enumerate(files):
-        try:
-            kept.append(_episode_arrays(path, encoder, label_interval, window, min_frames, val_fraction,
-                                        split_seed, encode_batch))
-        except EpisodeError as e:
-            skipped.append({"file": path.name, "reason": str(e)})
-        frames = sum(len(e.frame_times) for e in kept)
-        elapsed = time.perf_counter() - t0
-        log(f"[build-dataset] {i + 1}/{len(files)} episodes | {frames} frames | {len(skipped)} skipped | "
-            f"{frames / max(elapsed, 1e-9):.0f} frames/s")
-    if not kept:
-        raise DatasetError(f"no usable episode in {episodes_dir}; skipped: {skipped}")
-    if not any(e.split == "train" for e in kept):
-        kept[0].split = "train"  # one episode at least trains
-    if len(kept) > 1 and not any(e.split == "val" for e in kept):
-        kept[-1].split = "val"  # and one validates, when there are two
+    try:
+        options = dict(encoder_options or {})
+        fitted_here = encoder_name.removeprefix("patch_") in patch.FITTED and weights is None
+        if fitted_here:
+            # Fitted once on this dataset's training frames, then frozen and stored with the dataset.
+            _fit_patch_encoder(encoder_name, files, options, val_fraction, split_seed, tmp / "encoder.npz",
+                               max_fit_frames, log)
+            encoder = encoders.load(encoder_name, tmp / "encoder.npz")
+        else:
+            encoder = encoders.load(encoder_name, weights, **options)
+        min_frames = context_frames + 1
+        kept: list[EpisodeArrays] = []
+        skipped = []
+        t0 = time.perf_counter()
+        for i, path in enumerate(files):
+            try:
+                kept.append(_episode_arrays(path, encoder, label_interval, window, min_frames, val_fraction,
+                                            split_seed, encode_batch))
+            except EpisodeError as e:
+                skipped.append({"file": path.name, "reason": str(e)})
+            frames = sum(len(e.frame_times) for e in kept)
+            elapsed = time.perf_counter() - t0
+            log(f"[build-dataset] {i + 1}/{len(files)} episodes | {frames} frames | {len(skipped)} skipped | "
+                f"{frames / max(elapsed, 1e-9):.0f} frames/s")
+        if not kept:
+            raise DatasetError(f"no usable episode in {episodes_dir}; skipped: {skipped}")
+        if not any(e.split == "train" for e in kept):
+            kept[0].split = "train"  # one episode at least trains
+        if len(kept) > 1 and not any(e.split == "val" for e in kept):
+            kept[-1].split = "val"  # and one validates, when there are two
 
-    train = [e for e in kept if e.split == "train"]
-    stats = features.fit_zscore(np.concatenate([e.targets for e in train]),
-                                np.concatenate([e.targets_valid for e in train]))
-    prop = np.concatenate([e.proprio[e.window_valid] for e in train]).reshape(-1, train[0].proprio.shape[-1])
-    prop_mean = prop.mean(0) if len(prop) else np.zeros(train[0].proprio.shape[-1])
-    prop_std = np.maximum(prop.std(0) if len(prop) else np.ones_like(prop_mean), 1e-3)
+        train = [e for e in kept if e.split == "train"]
+        stats = features.fit_zscore(np.concatenate([e.targets for e in train]),
+                                    np.concatenate([e.targets_valid for e in train]))
+        prop = np.concatenate([e.proprio[e.window_valid] for e in train]).reshape(-1, train[0].proprio.shape[-1])
+        prop_mean = prop.mean(0) if len(prop) else np.zeros(train[0].proprio.shape[-1])
+        prop_std = np.maximum(prop.std(0) if len(prop) else np.ones_like(prop_mean), 1e-3)
 
-    arrays = {
-        "tokens": np.concatenate([e.tokens for e in kept]),
-        "proprio": np.concatenate([e.proprio for e in kept]),
-        "window_valid": np.concatenate([e.window_valid for e in kept]),
-        "targets": stats.apply(np.concatenate([e.targets for e in kept])).astype(np.float32),
-        "targets_valid": np.concatenate([e.targets_valid for e in kept]),
-        "labels": np.concatenate([e.labels for e in kept]),
-        "poses": np.concatenate([e.poses for e in kept]),
-        "frame_times": np.concatenate([e.frame_times for e in kept]),
-    }
-    arrays["targets"][~arrays["targets_valid"]] = 0.0
-    files_meta = {}
-    for name, arr in arrays.items():
-        np.save(tmp / f"{name}.npy", arr)
-        files_meta[name] = {"shape": list(arr.shape), "dtype": str(arr.dtype), "sha256": _sha256(tmp / f"{name}.npy")}
-    offset = 0
-    episodes = []
-    for e in kept:
-        episodes.append({"name": e.name, "split": e.split, "start": offset, **e.info})
-        offset += len(e.frame_times)
-    train_labels = np.concatenate([e.labels[e.targets_valid] for e in train])
-    manifest = {
-        "schema_version": SCHEMA_VERSION,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "source": str(episodes_dir.resolve()),
-        "encoder": {**_spec_dict(encoder.spec), "name": encoder_name,
-                    "weights": "encoder.npz" if fitted_here else (str(weights) if weights else None),
-                    "fitted_on_this_dataset": fitted_here},
-        "proprio_channels": list(__import__("feelwm_jax.sim.env", fromlist=["x"]).PROPRIO_CHANNELS),
-        "proprio_window": window,
-        "proprio_stats": {"mean": prop_mean.tolist(), "std": prop_std.tolist()},
-        "target_names": list(features.TARGET_NAMES),
-        "target_stats": stats.to_dict(),
-        "label_interval_s": label_interval,
-        "positive_fraction_train": float(train_labels.mean()) if len(train_labels) else 0.0,
-        "split": {"val_fraction": val_fraction, "seed": split_seed},
-        "frames": int(offset),
-        "episodes": episodes,
-        "skipped": skipped,
-        "arrays": files_meta,
-    }
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    tmp.rename(out)
-    log(f"[build-dataset] wrote {out}: {offset} frames from {len(kept)} episodes "
-        f"({sum(e.split == 'val' for e in kept)} val), {len(skipped)} skipped")
-    return manifest
+        arrays = {
+            "tokens": np.concatenate([e.tokens for e in kept]),
+            "proprio": np.concatenate([e.proprio for e in kept]),
+            "window_valid": np.concatenate([e.window_valid for e in kept]),
+            "targets": stats.apply(np.concatenate([e.targets for e in kept])).astype(np.float32),
+            "targets_valid": np.concatenate([e.targets_valid for e in kept]),
+            "labels": np.concatenate([e.labels for e in kept]),
+            "poses": np.concatenate([e.poses for e in kept]),
+            "frame_times": np.concatenate([e.frame_times for e in kept]),
+        }
+        arrays["targets"][~arrays["targets_valid"]] = 0.0
+        files_meta = {}
+        for name, arr in arrays.items():
+            np.save(tmp / f"{name}.npy", arr)
+            files_meta[name] = {"shape": list(arr.shape), "dtype": str(arr.dtype),
+                                "sha256": _sha256(tmp / f"{name}.npy")}
+        offset = 0
+        episodes = []
+        for e in kept:
+            episodes.append({"name": e.name, "split": e.split, "start": offset, **e.info})
+            offset += len(e.frame_times)
+        train_labels = np.concatenate([e.labels[e.targets_valid] for e in train])
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "source": str(episodes_dir.resolve()),
+            "encoder": {**_spec_dict(encoder.spec), "name": encoder_name,
+                        "weights": "encoder.npz" if fitted_here else (str(weights) if weights else None),
+                        "fitted_on_this_dataset": fitted_here},
+            "proprio_channels": list(__import__("feelwm_jax.sim.env", fromlist=["x"]).PROPRIO_CHANNELS),
+            "proprio_window": window,
+            "proprio_stats": {"mean": prop_mean.tolist(), "std": prop_std.tolist()},
+            "target_names": list(features.TARGET_NAMES),
+            "target_stats": stats.to_dict(),
+            "label_interval_s": label_interval,
+            "positive_fraction_train": float(train_labels.mean()) if len(train_labels) else 0.0,
+            "split": {"val_fraction": val_fraction, "seed": split_seed},
+            "frames": int(offset),
+            "episodes": episodes,
+            "skipped": skipped,
+            "arrays": files_meta,
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        tmp.rename(out)
+        log(f"[build-dataset] wrote {out}: {offset} frames from {len(kept)} episodes "
+            f"({sum(e.split == 'val' for e in kept)} val), {len(skipped)} skipped")
+        return manifest
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a failed build leaves nothing behind
+        raise
 
 
 def _spec_dict(spec) -> dict:
