@@ -206,3 +206,19 @@ def test_failed_build_leaves_nothing_behind(dataset, tmp_path):
     with pytest.raises(ValueError, match="unknown encoder"):
         build_dataset(episodes, tmp_path / "ds", "no_such_encoder", log=lambda m: None)
     assert not (tmp_path / "ds").exists() and not (tmp_path / "ds.partial").exists()
+
+
+def test_hazard_signal_labels_real_logs_without_failure_events(dataset, tmp_path):
+    episodes = dataset[1]["source"]
+    low = build_dataset(episodes, tmp_path / "low", "patch_dct", encoder_options={"grid": 2, "dim": 16},
+                        hazard=("roughness", 0.1), log=lambda m: None)  # the logs' roughness is 0.212
+    build_dataset(episodes, tmp_path / "high", "patch_dct", encoder_options={"grid": 2, "dim": 16},
+                  hazard=("roughness", 0.5), log=lambda m: None)
+    lab_low = np.asarray(open_arrays(tmp_path / "low")["labels"])
+    lab_high = np.asarray(open_arrays(tmp_path / "high")["labels"])
+    lab_none = np.asarray(open_arrays(dataset[0])["labels"])
+    np.testing.assert_array_equal(lab_high, lab_none)  # nothing above 0.5: only the recorded failures
+    assert lab_low.mean() > 0.9 and np.all(lab_low >= lab_none)
+    assert low["label_sources"] == ["failure events", "roughness > 0.1"]
+    with pytest.raises(DatasetError, match="not one of"):
+        build_dataset(episodes, tmp_path / "bad", "patch_dct", hazard=("speed", 1.0), log=lambda m: None)

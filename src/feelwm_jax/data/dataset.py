@@ -70,7 +70,8 @@ class EpisodeArrays:
 
 
 def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min_frames: int,
-                    val_fraction: float, split_seed: int, encode_batch: int) -> EpisodeArrays:
+                    val_fraction: float, split_seed: int, encode_batch: int,
+                    hazard: tuple[str, float] | None = None) -> EpisodeArrays:
     from feelwm_jax import encoders, features
     from feelwm_jax.data.mcap_io import EpisodeError, read_episode
     from feelwm_jax.sim.env import PROPRIO_CHANNELS
@@ -87,6 +88,13 @@ def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min
     targets, tvalid = features.window_targets(rec.samples, last, window=window)
     fail_times = [t for _, t in rec.failures]
     labels = features.failure_labels(rec.frame_times, fail_times, interval=label_interval)
+    if hazard is not None:
+        # Real logs have no failure events: frames whose raw target channel exceeds the threshold stand in
+        # for them, with the same look-ahead interval.
+        name, threshold = hazard
+        signal = np.where(tvalid, targets[:, features.TARGET_NAMES.index(name)], np.nan)
+        hazard_times = rec.frame_times[features.hazard_labels(signal, threshold)]
+        labels = labels | features.failure_labels(rec.frame_times, hazard_times, interval=label_interval)
     yaw = rec.samples[last, PROPRIO_CHANNELS.index("yaw")]
     poses = np.concatenate([rec.positions[last, :2], yaw[:, None]], axis=1).astype(np.float32)
     frames = encoders.prepare(encoder.spec, rec.rgb, rec.depth)
@@ -148,9 +156,13 @@ def _fit_patch_encoder(name: str, files, options: dict, val_fraction: float, spl
 def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_interval: float = 1.0,
                   val_fraction: float = 0.1, split_seed: int = 0, window: int = 50, context_frames: int = 4,
                   encode_batch: int = 256, encoder_options: dict | None = None, max_fit_frames: int = 4096,
-                  log=None) -> dict:
+                  hazard: tuple[str, float] | None = None, log=None) -> dict:
     """Read every ``*.mcap`` in ``episodes_dir``, encode and derive, write the dataset folder ``out``.
-    Episodes that cannot be used are skipped and listed with the reason; returns the manifest."""
+    Episodes that cannot be used are skipped and listed with the reason; returns the manifest.
+
+    ``hazard=(target name, threshold)``: for real logs without failure events, a frame whose raw target
+    channel (e.g. roughness) exceeds the threshold is labelled like a failure (unsafe within
+    ``label_interval`` before it), in addition to any recorded failures."""
     from feelwm_jax import encoders, features
     from feelwm_jax.data.mcap_io import EpisodeError
 
@@ -161,6 +173,8 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
         raise DatasetError(f"no *.mcap episodes in {episodes_dir}")
     if out.exists():
         raise DatasetError(f"{out} already exists; choose another --out or remove it")
+    if hazard is not None and hazard[0] not in features.TARGET_NAMES:
+        raise DatasetError(f"hazard target {hazard[0]!r} is not one of {', '.join(features.TARGET_NAMES)}")
     from feelwm_jax.encoders import patch
 
     tmp = out.with_name(out.name + ".partial")
@@ -184,7 +198,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
         for i, path in enumerate(files):
             try:
                 kept.append(_episode_arrays(path, encoder, label_interval, window, min_frames, val_fraction,
-                                            split_seed, encode_batch))
+                                            split_seed, encode_batch, hazard))
             except EpisodeError as e:
                 skipped.append({"file": path.name, "reason": str(e)})
             frames = sum(len(e.frame_times) for e in kept)
@@ -240,6 +254,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "target_names": list(features.TARGET_NAMES),
             "target_stats": stats.to_dict(),
             "label_interval_s": label_interval,
+            "label_sources": ["failure events"] + ([f"{hazard[0]} > {hazard[1]}"] if hazard else []),
             "positive_fraction_train": float(train_labels.mean()) if len(train_labels) else 0.0,
             "split": {"val_fraction": val_fraction, "seed": split_seed},
             "frames": int(offset),
