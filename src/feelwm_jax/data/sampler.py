@@ -26,12 +26,13 @@ from feelwm_jax.data.dataset import DatasetError, load_manifest, open_arrays
 DTS = (0.1, 0.2, 0.5, 1.0)  # s (paper)
 
 
-def pose_change(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """Body-frame (dx, dy, dpsi) taking pose p0 = (x, y, yaw) to p1, for arrays [..., 3]."""
+def pose_change(p0, p1, xp=np):
+    """Body-frame (dx, dy, dpsi) taking pose p0 = (x, y, yaw) to p1, for arrays [..., 3] (numpy, or
+    jax.numpy via ``xp``: the closed loop builds its context actions with the same definition)."""
     d = p1[..., :2] - p0[..., :2]
-    c, s = np.cos(p0[..., 2]), np.sin(p0[..., 2])
+    c, s = xp.cos(p0[..., 2]), xp.sin(p0[..., 2])
     dpsi = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dpsi], -1)
+    return xp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dpsi], -1)
 
 
 def integrate_pose_changes(p0: np.ndarray, changes: np.ndarray) -> np.ndarray:

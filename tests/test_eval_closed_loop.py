@@ -1,0 +1,82 @@
+"""The compiled closed loop (core): same result as stepping it one control step at a time, replans on
+schedule, and its log yields every episode metric. Tiny world model at random init, 2 worlds."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from feelwm_jax import encoders, model, plan
+from feelwm_jax.config import get_preset
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.metrics import aggregate, episode_metrics
+from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+
+B, STEPS = 2, 6
+
+
+@pytest.fixture(scope="module")
+def loop_run():
+    mcfg = dataclasses.replace(get_preset("tiny").model, proprio_channels=21)
+    params = model.init_params(jax.random.key(0), mcfg)
+    enc = encoders.load("patch_dct", grid=2, dim=16)
+    env = RoughTerrainEnv(EnvConfig(start="park", start_mode="route_start"), num_worlds=B)
+    benv = BatchedEnv(env)
+    pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=8, iterations=1)
+    route = env.world.routes["park"]
+    goal_xy = jnp.asarray(np.array(route.goals, np.float32))[None].repeat(B, 0)
+    n_goals = jnp.full(B, goal_xy.shape[1])
+    stats = (np.zeros(21), np.ones(21))
+    state = benv.reset_keys(jax.random.key(0))
+    probe = ClosedLoop(benv, enc, mcfg, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)), goal_xy,
+                       n_goals, stats)
+    ls0 = probe.init(state, jax.random.key(1))
+    goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
+    loop = ClosedLoop(benv, enc, mcfg, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats)
+    ls, log = loop.make_run(STEPS)(params, ls0)
+    return loop, params, ls0, ls, jax.device_get(log), route
+
+
+def test_compiled_loop_equals_stepping_its_parts(loop_run):
+    loop, params, ls0, ls, log, _ = loop_run
+    step = jax.jit(loop.step)
+    s = ls0
+    for i in range(STEPS):
+        s, one = step(params, s)
+        np.testing.assert_allclose(np.asarray(one["pose"]), log["pose"][i], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(one["action"]), log["action"][i], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.tokens), np.asarray(ls.tokens), atol=1e-6)
+    assert int(ls.step) == STEPS
+
+
+def test_actions_follow_the_plan_between_replans(loop_run):
+    loop, _, _, ls, log, _ = loop_run
+    actions, rates = log["action"], log["plan_rates"]  # [STEPS, B, 4], [STEPS, B, H, 3]
+    assert np.all(np.isfinite(actions)) and np.allclose(actions[..., 3], 0.1)
+    # One plan for steps 0-3 (each executes its own plan step), a new one at step 4.
+    for i in (1, 2, 3):
+        np.testing.assert_array_equal(rates[i], rates[0])
+    assert not np.allclose(rates[4], rates[0])
+    for i in range(STEPS):
+        expect = np.asarray(plan.to_actions(jnp.asarray(rates[i]), loop.pcfg))[:, i % 4]
+        np.testing.assert_allclose(actions[i], expect, atol=1e-6)
+    moved = np.linalg.norm(log["pose"][-1, :, :2] - log["pose"][0, :, :2], axis=-1)
+    assert np.all(moved < 1.0)  # at most 1 m/s for 0.6 s
+
+
+def test_log_gives_every_metric(loop_run):
+    _, _, _, _, log, route = loop_run
+    episodes = []
+    for w in range(B):
+        failures = {k: (float(log["failure_time"][-1, w, i]) if log["failed"][-1, w, i] else None)
+                    for i, k in enumerate(FAILURES)}
+        m = episode_metrics(log["pose"][:, w], log["acc_z"][:, w].reshape(-1), route, failures, t0=0.1)
+        assert 0.0 <= m["progress"] <= 100.0 and np.isfinite(m["roughness"]) and np.isfinite(m["yaw_vibration"])
+        assert m["success"] is False or m["success"] == 0
+        episodes.append(m)
+    agg = aggregate(episodes)
+    assert agg["n"] == B
+    for key in ("success", "progress", "roughness", "yaw_vibration", "rollover", "collision", "stall"):
+        assert key in agg and agg[key]["low"] <= agg[key]["mean"] <= agg[key]["high"]
