@@ -165,6 +165,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     ``label_interval`` before it), in addition to any recorded failures."""
     from feelwm_jax import encoders, features
     from feelwm_jax.data.mcap_io import EpisodeError
+    from feelwm_jax.sim.env import PROPRIO_CHANNELS
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     episodes_dir, out = Path(episodes_dir), Path(out)
@@ -245,10 +246,10 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "schema_version": SCHEMA_VERSION,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "source": str(episodes_dir.resolve()),
-            "encoder": {**_spec_dict(encoder.spec), "name": encoder_name,
+            "encoder": {**encoder.spec.to_dict(), "name": encoder_name,
                         "weights": "encoder.npz" if fitted_here else (str(weights) if weights else None),
                         "fitted_on_this_dataset": fitted_here},
-            "proprio_channels": list(__import__("feelwm_jax.sim.env", fromlist=["x"]).PROPRIO_CHANNELS),
+            "proprio_channels": list(PROPRIO_CHANNELS),
             "proprio_window": window,
             "proprio_stats": {"mean": prop_mean.tolist(), "std": prop_std.tolist()},
             "target_names": list(features.TARGET_NAMES),
@@ -262,7 +263,9 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "skipped": skipped,
             "arrays": files_meta,
         }
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        text = json.dumps(manifest, indent=2) + "\n"
+        manifest = json.loads(text)  # return exactly what is stored (tuples become lists)
+        (tmp / "manifest.json").write_text(text)
         tmp.rename(out)
         log(f"[build-dataset] wrote {out}: {offset} frames from {len(kept)} episodes "
             f"({sum(e.split == 'val' for e in kept)} val), {len(skipped)} skipped")
@@ -270,11 +273,6 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed build leaves nothing behind
         raise
-
-
-def _spec_dict(spec) -> dict:
-    d = dataclasses.asdict(spec) if dataclasses.is_dataclass(spec) else dict(spec._asdict())
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
 def load_manifest(ds) -> dict:

@@ -105,7 +105,10 @@ class ClosedLoop:
         key, k_plan = jax.random.split(ls.key)
         state = jax.vmap(env.reset_done)(ls.env)
         new_ep = state.info["time"] <= 0.0
-        tokens, proprio = self.observe(state)
+        # The restarted worlds' first frame: rendered only when some world restarted this step (rare),
+        # otherwise the newest context frame stands in (and is not used).
+        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state),
+                                       lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
         fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, _pose3(state.obs["pose"]))
         sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),

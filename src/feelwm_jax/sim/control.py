@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 
 
@@ -171,6 +170,3 @@ def up_z_from_quat(q):
     """z component of the body's up axis in the world frame (1 upright, 0 on its side)."""
     x, y = q[1], q[2]
     return 1 - 2 * (x * x + y * y)
-
-
-jax_tree_where = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731

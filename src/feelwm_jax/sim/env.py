@@ -10,7 +10,6 @@ Every function here is written for one world; ``BatchedEnv`` vmaps them and jits
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -386,7 +385,3 @@ class BatchedEnv:
             rc = self.env.render_context(self.num_worlds)
             self._render = jax.jit(lambda d: self.env.render_batch(d, rc))
         return self._render(state.data)
-
-
-def replace_cfg(cfg: EnvConfig, **kw) -> EnvConfig:
-    return dataclasses.replace(cfg, **kw)

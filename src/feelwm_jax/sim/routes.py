@@ -7,14 +7,13 @@ learn the detour. Specs live in ``envs/routes/NAME.json``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from feelwm_jax.sim.terrain import SpecError, envs_dir
+from feelwm_jax.sim.terrain import SpecError, list_specs, read_spec
 
 
 @dataclass(frozen=True)
@@ -41,7 +40,7 @@ class Route:
 
 
 def list_routes() -> list[str]:
-    return sorted(p.stem for p in (envs_dir() / "routes").glob("*.json"))
+    return list_specs("routes")
 
 
 def _points(spec: dict, key: str, path: Path, min_len: int) -> tuple[tuple[float, float], ...]:
@@ -72,15 +71,7 @@ def parse_route(spec: dict, path: Path) -> Route:
 
 def load_route(name_or_path: str) -> Route:
     """A route by name (``envs/routes/NAME.json``) or path; errors name the file and the field."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = envs_dir() / "routes" / f"{name_or_path}.json"
-        if not path.exists():
-            raise SpecError(f"unknown route {name_or_path!r}; valid: {', '.join(list_routes())}")
-    try:
-        spec = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SpecError(f"{path}: not valid JSON ({e})") from e
+    spec, path = read_spec("routes", name_or_path, "route")
     return parse_route(spec, path)
 
 

@@ -107,21 +107,32 @@ def envs_dir() -> Path:
     return Path(os.environ.get("FEELWM_ENVS", Path(__file__).resolve().parents[3] / "envs"))
 
 
+def list_specs(kind: str) -> list[str]:
+    """Names of the specs in ``envs/<kind>/`` (kind: "worlds" or "routes")."""
+    return sorted(p.stem for p in (envs_dir() / kind).glob("*.json"))
+
+
+def read_spec(kind: str, name_or_path: str, what: str) -> tuple[dict, Path]:
+    """The JSON of a spec given by name (``envs/<kind>/NAME.json``) or path; a clear error for an unknown
+    name (listing the valid ones) or a file that is not JSON."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = envs_dir() / kind / f"{name_or_path}.json"
+        if not path.exists():
+            raise SpecError(f"unknown {what} {name_or_path!r}; valid: {', '.join(list_specs(kind))}")
+    try:
+        return json.loads(path.read_text()), path
+    except json.JSONDecodeError as e:
+        raise SpecError(f"{path}: not valid JSON ({e})") from e
+
+
 def list_worlds() -> list[str]:
-    return sorted(p.stem for p in (envs_dir() / "worlds").glob("*.json"))
+    return list_specs("worlds")
 
 
 def load_world_spec(name_or_path: str) -> tuple[dict, Path]:
     """Read and validate a world spec by name (``envs/worlds/NAME.json``) or path."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = envs_dir() / "worlds" / f"{name_or_path}.json"
-        if not path.exists():
-            raise SpecError(f"unknown world map {name_or_path!r}; valid: {', '.join(list_worlds())}")
-    try:
-        spec = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SpecError(f"{path}: not valid JSON ({e})") from e
+    spec, path = read_spec("worlds", name_or_path, "world map")
     validate_world_spec(spec, path)
     return spec, path
 
