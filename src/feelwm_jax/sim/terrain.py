@@ -384,9 +384,10 @@ def _paint_texture(h, rough, slope, ditch, geoms, res, tex_res, rng) -> np.ndarr
 
 
 def save_map_png(terrain: Terrain, path, routes=(), trajectories=(), failures=(), title: str | None = None,
-                 layer: str = "roughness") -> Path:
+                 layer: str = "roughness", colors=None) -> Path:
     """Top-down map: texture or roughness with obstacles, routes (goals + reference line), trajectories
-    and failure markers. ``trajectories``: list of (label, [T, 2] xy); ``failures``: list of (kind, x, y)."""
+    and failure markers. ``trajectories``: list of (label, [T, 2] xy); ``failures``: list of (kind, x, y);
+    ``colors``: optional matplotlib colour per trajectory (None, or a None entry: the default cycle)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -423,9 +424,10 @@ def save_map_png(terrain: Terrain, path, routes=(), trajectories=(), failures=()
         ax.plot(ref[:, 0], ref[:, 1], color="deepskyblue", lw=1.5, ls="--")
         ax.plot(goals[:, 0], goals[:, 1], color="w", lw=0.8, ls=":")
         ax.scatter(goals[:, 0], goals[:, 1], marker="*", s=90, color="gold", ec="k", lw=0.5, zorder=5)
-    for label, xy in trajectories:
+    for i, (label, xy) in enumerate(trajectories):
         xy = np.asarray(xy)
-        ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=label or None)
+        color = {"color": colors[i]} if colors is not None and colors[i] is not None else {}
+        ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=label or None, **color)
     markers = {"rollover": ("X", "red"), "collision": ("s", "orange"), "stall": ("o", "yellow"),
                "diverged": ("P", "magenta")}
     for kind, x, y in failures:
