@@ -1,5 +1,6 @@
-"""The compiled closed loop (core): same result as stepping it one control step at a time, replans on
-schedule, and its log yields every episode metric. Tiny world model at random init, 2 worlds."""
+"""The compiled closed loop: same result as stepping it one control step at a time, replans on schedule,
+the reference controllers act as specified, and its log yields every episode metric. Tiny world model at
+random init on 2 worlds, plus one world each for the reference-line follower and straight-to-goal."""
 
 import dataclasses
 
@@ -10,11 +11,12 @@ import pytest
 
 from feelwm_jax import encoders, model, plan
 from feelwm_jax.config import get_preset
-from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
 
-B, STEPS = 2, 6
+B, STEPS = 4, 6
+WORLDS = (2, 1, 1)  # model, reference follower, straight to goal
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +32,14 @@ def loop_run():
     n_goals = jnp.full(B, goal_xy.shape[1])
     stats = (np.zeros(21), np.ones(21))
     state = benv.reset_keys(jax.random.key(0))
-    probe = ClosedLoop(benv, enc, mcfg, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)), goal_xy,
-                       n_goals, stats)
+    methods = [Method("wm", "model", mcfg, 1.0), Method("ref", "reference"), Method("straight", "straight")]
+    probe = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)),
+                       goal_xy, n_goals, stats)
     ls0 = probe.init(state, jax.random.key(1))
     goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
-    loop = ClosedLoop(benv, enc, mcfg, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats)
+    loop = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats,
+                      video_worlds=(0, 3))
+    params = (params, None, None)
     ls, log = loop.make_run(STEPS)(params, ls0)
     return loop, params, ls0, ls, jax.device_get(log), route
 
@@ -53,7 +58,8 @@ def test_compiled_loop_equals_stepping_its_parts(loop_run):
 
 def test_actions_follow_the_plan_between_replans(loop_run):
     loop, _, _, ls, log, _ = loop_run
-    actions, rates = log["action"], log["plan_rates"]  # [STEPS, B, 4], [STEPS, B, H, 3]
+    m = slice(0, WORLDS[0])  # the model's worlds
+    actions, rates = log["action"][:, m], log["plan_rates"][:, m]  # [STEPS, n, 4], [STEPS, n, H, 3]
     assert np.all(np.isfinite(actions)) and np.allclose(actions[..., 3], 0.1)
     # One plan for steps 0-3 (each executes its own plan step), a new one at step 4.
     for i in (1, 2, 3):
@@ -62,14 +68,37 @@ def test_actions_follow_the_plan_between_replans(loop_run):
     for i in range(STEPS):
         expect = np.asarray(plan.to_actions(jnp.asarray(rates[i]), loop.pcfg))[:, i % 4]
         np.testing.assert_allclose(actions[i], expect, atol=1e-6)
-    moved = np.linalg.norm(log["pose"][-1, :, :2] - log["pose"][0, :, :2], axis=-1)
+    moved = np.linalg.norm(log["pose"][-1, m, :2] - log["pose"][0, m, :2], axis=-1)
     assert np.all(moved < 1.0)  # at most 1 m/s for 0.6 s
+
+
+def test_reference_controllers_drive_toward_their_targets(loop_run):
+    from feelwm_jax.sim import control as ctl
+
+    loop, _, _, _, log, route = loop_run
+    cfg = loop.env.cfg
+    ref_w, straight_w = WORLDS[0], WORLDS[0] + 1
+    # Straight to goal: pure pursuit of the current goal at the baseline speed, from the pose before the step.
+    for i in range(1, STEPS):
+        pose = log["pose"][i - 1, straight_w]
+        goal = np.asarray(route.goals[log["goal_index"][i - 1, straight_w]], np.float32)
+        v, om = ctl.pursue_point(jnp.asarray(pose[:2]), jnp.asarray(pose[5]), jnp.asarray(goal),
+                                 jnp.asarray(loop.cfg.baseline_speed), cfg.control)
+        expect = ctl.twist_to_pose_change(v, om, jnp.asarray(cfg.control_dt))
+        np.testing.assert_allclose(log["action"][i, straight_w], np.asarray(expect), atol=1e-5)
+    # Both controllers move forward along the route; the model's plan rates are not used by them.
+    for w in (ref_w, straight_w):
+        assert log["pose"][-1, w, 0] > log["pose"][0, w, 0]
+        assert np.all(log["action"][:, w, 0] > 0)
+    assert not np.allclose(log["action"][:, ref_w], log["action"][:, straight_w])
+    # Camera frames of the requested worlds are logged.
+    assert log["rgb"].shape == (STEPS, 2, *cfg.camera_size, 3) and log["rgb"].dtype == np.uint8
 
 
 def test_log_gives_every_metric(loop_run):
     _, _, _, _, log, route = loop_run
     episodes = []
-    for w in range(B):
+    for w in range(WORLDS[0]):
         failures = {k: (float(log["failure_time"][-1, w, i]) if log["failed"][-1, w, i] else None)
                     for i, k in enumerate(FAILURES)}
         m = episode_metrics(log["pose"][:, w], log["acc_z"][:, w].reshape(-1), route, failures, t0=0.1)
@@ -77,6 +106,6 @@ def test_log_gives_every_metric(loop_run):
         assert m["success"] is False or m["success"] == 0
         episodes.append(m)
     agg = aggregate(episodes)
-    assert agg["n"] == B
+    assert agg["n"] == WORLDS[0]
     for key in ("success", "progress", "roughness", "yaw_vibration", "rollover", "collision", "stall"):
         assert key in agg and agg[key]["low"] <= agg[key]["mean"] <= agg[key]["high"]

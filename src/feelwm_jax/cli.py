@@ -237,6 +237,15 @@ def build_parser() -> argparse.ArgumentParser:
     from feelwm_jax.data.collect import register as register_collect
 
     register_collect(sub, bsub)  # `feelwm collect`
+    from feelwm_jax.eval.cli import register as register_eval
+
+    register_eval(sub)  # `feelwm eval closed-loop`
+    from feelwm_jax.eval.bench import register_bench as register_closed_loop_bench
+
+    register_closed_loop_bench(bsub)  # `feelwm bench closed-loop`
+    from feelwm_jax.demo import register as register_demo
+
+    register_demo(sub)  # `feelwm demo`
     return parser
 
 

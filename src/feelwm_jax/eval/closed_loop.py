@@ -1,34 +1,65 @@
 """The fully compiled closed loop: physics, sensors, camera, encoder, CEM planner and controller for B
-worlds inside one jitted ``lax.scan`` over control steps (issue 7; the core only, no CLI or report yet).
+worlds inside one jitted ``lax.scan`` over control steps.
+
+The B worlds are split between *methods* that share one physics batch (physics costs the same for 1 or
+100 worlds on this CPU, so comparing six controllers in one batch costs about what one does):
+
+* ``model``: a world model plans with the CEM (its own parameters, variant flags and ``lambda_fail``);
+* ``reference``: the privileged reference-line follower (pure pursuit along the route's safe line);
+* ``straight``: pure pursuit straight toward the current goal position (what ignoring terrain gives).
 
 Every control step: worlds whose episode ended start over (with a fresh context and the first goal); at
-every ``replan_every``-th step the world model's CEM plans for all worlds at once (a ``lax.cond`` on the
-shared step counter); the current plan step (its first steps are one control period each) goes to the
-env's pure-pursuit controller; the new frame is rendered, encoded and pushed into the context; the goal
-advances when the privileged position is within ``goal_radius`` of it.
+every ``replan_every``-th step each model method plans for its worlds (one ``lax.cond`` on the shared step
+counter); a model world executes the current step of its plan (the plan's first steps last one control
+period each), the reference controllers act from the privileged pose; the new frame is rendered, encoded
+and pushed into the context; the goal advances when the privileged position is strictly within
+``goal_radius`` of it (``eval.metrics.advance_goal``; one goal per step).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.sampler import pose_change
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
+from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
+from feelwm_jax.sim.explore import reference_action
+
+METHOD_KINDS = ("model", "reference", "straight")
+
+
+@dataclass(frozen=True)
+class Method:
+    """One compared controller. ``model_cfg`` and ``lambda_fail`` apply to kind ``model`` only."""
+
+    name: str
+    kind: str = "model"
+    model_cfg: ModelConfig | None = None
+    lambda_fail: float = 1.0
+
+    def __post_init__(self):
+        if self.kind not in METHOD_KINDS:
+            raise ValueError(f"method {self.name!r}: kind must be one of {METHOD_KINDS}, got {self.kind!r}")
+        if (self.kind == "model") != (self.model_cfg is not None):
+            raise ValueError(f"method {self.name!r}: a model_cfg is needed for kind 'model' and only for it")
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     replan_every: int = 4  # control steps between replans (paper)
-    lambda_fail: float = 1.0  # (paper)
     goal_radius: float = 1.0  # m: privileged-position rule that advances to the next goal (ours)
+    baseline_speed: float = 0.6  # m/s of the two reference controllers
+    lookahead: float = 1.2  # m: the reference-line follower's pursuit point
 
 
 class LoopState(NamedTuple):
@@ -46,58 +77,127 @@ def _pose3(pose6):
     return jnp.stack([pose6[..., 0], pose6[..., 1], pose6[..., 5]], -1)
 
 
+def _context_shape(methods: Sequence[Method], encoder):
+    """(context frames, tokens, dim) shared by every model method (they share the context buffers)."""
+    shapes = {(m.model_cfg.context_frames, m.model_cfg.num_tokens, m.model_cfg.token_dim, m.model_cfg.proprio_window,
+               m.model_cfg.proprio_channels) for m in methods if m.kind == "model"}
+    if len(shapes) > 1:
+        raise ValueError(f"model methods disagree on (context frames, tokens, dim, window, channels): {shapes}")
+    spec = encoder.spec
+    t, n, e = (shapes.pop()[:3] if shapes else (1, spec.tokens_per_frame, spec.token_dim))
+    if (n, e) != (spec.tokens_per_frame, spec.token_dim):
+        raise ValueError(f"encoder {spec.name} gives {spec.tokens_per_frame} x {spec.token_dim} tokens, the models "
+                         f"expect {n} x {e}")
+    if spec.channels != "rgbd":
+        raise ValueError(f"the closed loop encodes in-graph with preprocess.rgbd; encoder {spec.name} takes "
+                         f"{spec.channels!r} input (use a patch encoder)")
+    return t
+
+
 class ClosedLoop:
-    """Bind an env (B worlds), a frozen encoder, a world model and its planner; ``init`` and ``run``.
+    """Bind an env (B worlds), a frozen encoder and the compared methods; ``init``, ``step``, ``make_run``.
 
+    methods / worlds: which method drives how many worlds (contiguous blocks, in order; sum = B).
     goals: tokens [B, G, N, E] and positions [B, G, 2] per world (padded; ``n_goals`` [B] real ones).
-    proprio_stats: (mean [C], std [C]) the model was trained with (the dataset manifest's)."""
+    proprio_stats: (mean [C], std [C]) the models were trained with (the dataset manifest's).
+    video_worlds: worlds whose camera frames go into the log (``rgb`` [steps, K, H, W, 3]).
+    ``params`` passed to ``step``/``run``: a tuple with one entry per method (None for the controllers).
+    """
 
-    def __init__(self, benv: BatchedEnv, encoder, model_cfg: ModelConfig, planner_cfg: plan_mod.PlannerConfig,
-                 loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals, proprio_stats):
-        if planner_cfg.step_durations_s[: loop_cfg.replan_every] != (benv.env.cfg.control_dt,) * loop_cfg.replan_every:
+    def __init__(self, benv: BatchedEnv, encoder, methods: Sequence[Method], worlds: Sequence[int],
+                 planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals,
+                 proprio_stats, video_worlds: Sequence[int] = ()):
+        dt = benv.env.cfg.control_dt
+        if len(methods) != len(worlds) or sum(worlds) != benv.num_worlds or min(worlds) < 1:
+            raise ValueError(f"worlds per method {tuple(worlds)} must be positive and sum to the env's "
+                             f"{benv.num_worlds} worlds, one entry per method ({len(methods)})")
+        if len({m.name for m in methods}) != len(methods):
+            raise ValueError(f"method names must be unique: {[m.name for m in methods]}")
+        if planner_cfg.step_durations_s[: loop_cfg.replan_every] != (dt,) * loop_cfg.replan_every:
             raise ValueError("the plan's first replan_every steps must each last one control period "
-                             f"({benv.env.cfg.control_dt} s): {planner_cfg.step_durations_s}")
+                             f"({dt} s): {planner_cfg.step_durations_s}")
+        self.context_frames = _context_shape(methods, encoder)
         self.benv, self.env, self.encoder = benv, benv.env, encoder
-        self.mcfg, self.pcfg, self.cfg = model_cfg, planner_cfg, loop_cfg
+        self.methods, self.worlds = tuple(methods), tuple(int(w) for w in worlds)
+        starts = np.concatenate([[0], np.cumsum(self.worlds)])
+        self.slices = tuple(slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True))
+        self.kind_id = jnp.asarray(np.repeat([METHOD_KINDS.index(m.kind) for m in methods], self.worlds), jnp.int32)
+        self.pcfg, self.cfg = planner_cfg, loop_cfg
         self.goal_tokens, self.goal_xy = jnp.asarray(goal_tokens), jnp.asarray(goal_xy)
         self.n_goals = jnp.asarray(n_goals, jnp.int32)
         self.prop_mean = jnp.asarray(proprio_stats[0], jnp.float32)
         self.prop_std = jnp.asarray(proprio_stats[1], jnp.float32)
-        self.planner = plan_mod.make_batched_planner(model_cfg, planner_cfg)
+        self.planners = tuple(plan_mod.make_batched_planner(m.model_cfg, planner_cfg) if m.kind == "model" else None
+                              for m in methods)
+        self.video_worlds = tuple(int(w) for w in video_worlds)
         self._rc = self.env.render_context(benv.num_worlds)
 
+    def method_of_world(self) -> list[str]:
+        return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
+
     def observe(self, env_state: State):
-        """Encoded frames [B, N, E] and standardized proprio windows [B, W, C] of the current states."""
+        """Encoded frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
         rgb, depth = self.env.render_batch(env_state.data, self._rc)
         tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
         proprio = (env_state.obs["proprio"] - self.prop_mean) / self.prop_std
-        return tokens, proprio
+        return tokens, proprio, rgb
 
     def _fresh_context(self, tokens, proprio, pose3):
-        t = self.mcfg.context_frames
-        rep = lambda x: jnp.repeat(x[:, None], t, axis=1)  # noqa: E731
+        rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)  # noqa: E731
         return rep(tokens), rep(proprio), rep(pose3)
 
     def init(self, env_state: State, key) -> LoopState:
-        tokens, proprio = self.observe(env_state)
+        """The loop state at the envs' current states (jitted: an eagerly built state would make the first
+        ``run`` call compile a second time)."""
+        if not hasattr(self, "_init_jit"):
+            self._init_jit = jax.jit(self._init)
+        return self._init_jit(env_state, key)
+
+    def _init(self, env_state: State, key) -> LoopState:
+        tokens, proprio, _ = self.observe(env_state)
         ctx_t, ctx_p, ctx_pose = self._fresh_context(tokens, proprio, _pose3(env_state.obs["pose"]))
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
         return LoopState(env_state, ctx_t, ctx_p, ctx_pose, jnp.zeros(b, jnp.int32), rates,
                          jnp.zeros((), jnp.int32), key)
 
-    def _replan(self, params, ls: LoopState, key):
-        past = pose_change(ls.poses[:, :-1], ls.poses[:, 1:], xp=jnp)
-        dt = jnp.full(past.shape[:-1] + (1,), self.env.cfg.control_dt)
-        past = jnp.concatenate([past, dt], -1)
-        proprio = ls.proprio if self.mcfg.proprio_input else None
-        ctx = jax.vmap(lambda t, p, a: plan_mod.model_context(params, self.mcfg, t, p, a),
-                       in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens, proprio, past)
-        b = self.benv.num_worlds
-        goal = self.goal_tokens[jnp.arange(b), ls.goal_index]
-        warm = jax.vmap(lambda r: plan_mod.shift_plan(r, self.pcfg, self.cfg.replan_every * self.env.cfg.control_dt))
-        result = self.planner(params, ctx, goal, jax.random.split(key, b), self.cfg.lambda_fail, warm(ls.plan_rates))
+    def _replan_method(self, i: int, params, ls: LoopState, key):
+        """New plan rates [n, H, 3] for method i's worlds."""
+        m, sl = self.methods[i], self.slices[i]
+        mcfg = m.model_cfg
+        poses = ls.poses[sl]
+        past = pose_change(poses[:, :-1], poses[:, 1:], xp=jnp)
+        past = jnp.concatenate([past, jnp.full(past.shape[:-1] + (1,), self.env.cfg.control_dt)], -1)
+        proprio = ls.proprio[sl] if mcfg.proprio_input else None
+        ctx = jax.vmap(lambda t, p, a: plan_mod.model_context(params, mcfg, t, p, a),
+                       in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
+        n = self.worlds[i]
+        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        elapsed = self.cfg.replan_every * self.env.cfg.control_dt
+        warm = jax.vmap(lambda r: plan_mod.shift_plan(r, self.pcfg, elapsed))(ls.plan_rates[sl])
+        result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm)
         return result.rates
+
+    def _replan(self, params, ls: LoopState, key):
+        rates = ls.plan_rates
+        keys = jax.random.split(key, len(self.methods))
+        for i, m in enumerate(self.methods):
+            if m.kind == "model":
+                rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i]))
+        return rates
+
+    def _controller_actions(self, state: State, goal_index):
+        """Actions [B, 4] of the reference-line follower and of straight-to-goal pursuit, for every world."""
+        env, cfg = self.env, self.cfg
+        ref = jax.vmap(lambda s: reference_action(env, None, s, cfg.baseline_speed, cfg.lookahead)[0])(state)
+        pose = state.obs["pose"]
+        goal = self.goal_xy[jnp.arange(self.benv.num_worlds), goal_index]
+
+        def straight(p, g):
+            v, omega = ctl.pursue_point(p[:2], p[5], g, jnp.asarray(cfg.baseline_speed), env.cfg.control)
+            return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
+
+        return ref, jax.vmap(straight)(pose, goal)
 
     def step(self, params, ls: LoopState):
         """One control step for all worlds (the scan body; also callable on its own)."""
@@ -107,18 +207,26 @@ class ClosedLoop:
         new_ep = state.info["time"] <= 0.0
         # The restarted worlds' first frame: rendered only when some world restarted this step (rare),
         # otherwise the newest context frame stands in (and is not used).
-        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state),
+        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state)[:2],
                                        lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
         fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, _pose3(state.obs["pose"]))
         sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
         k = ls.step % self.cfg.replan_every
-        rates = jax.lax.cond(k == 0, lambda: self._replan(params, ls, k_plan), lambda: ls.plan_rates)
+        if any(m.kind == "model" for m in self.methods):
+            rates = jax.lax.cond(k == 0, lambda: self._replan(params, ls, k_plan), lambda: ls.plan_rates)
+        else:
+            rates = ls.plan_rates
         rates = jnp.where(new_ep[:, None, None] & (k != 0), ls.plan_rates, rates)
-        action = plan_mod.to_actions(rates, self.pcfg)[:, k]
+        planned = plan_mod.to_actions(rates, self.pcfg)[:, k]
+        action = planned
+        if any(m.kind != "model" for m in self.methods):  # static: no controller work for model-only batches
+            ref, straight = self._controller_actions(state, ls.goal_index)
+            kid = self.kind_id[:, None]
+            action = jnp.where(kid == 0, planned, jnp.where(kid == 1, ref, straight))
         state = jax.vmap(env.step)(state, action)
-        tokens, proprio = self.observe(state)
+        tokens, proprio, rgb = self.observe(state)
         push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
         pose3 = _pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius))(
@@ -128,7 +236,9 @@ class ClosedLoop:
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
                "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, 2], "episode": state.info["episode"],
-               "arrived": state.info["arrived"], "plan_rates": rates}
+               "arrived": state.info["arrived"], "time": state.info["time"], "plan_rates": rates}
+        if self.video_worlds:
+            log["rgb"] = rgb[jnp.asarray(self.video_worlds)]
         return ls, log
 
     def make_run(self, steps: int):
@@ -139,4 +249,3 @@ class ClosedLoop:
             return jax.lax.scan(lambda c, _: self.step(params, c), ls, None, length=steps)
 
         return run
-

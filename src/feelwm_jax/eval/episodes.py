@@ -1,0 +1,175 @@
+"""Run closed-loop episodes of several methods on one route and measure them (host side).
+
+Each method drives ``episodes`` worlds of one physics batch; episode e of every method starts from the
+same perturbed start pose (route start + uniform lateral offset and heading error drawn from the seed and
+e), so episodes are paired across methods. The compiled loop runs in chunks; the host reads each chunk's
+log for progress and keeps every world's first episode (worlds that finish early restart and are ignored).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from feelwm_jax import plan as plan_mod
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.goals import GoalSet
+from feelwm_jax.eval.metrics import aggregate, episode_metrics
+from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.routes import load_route
+
+
+@dataclass
+class EpisodeTrace:
+    """One world's first episode: what happened, step by step (post-step poses at t = dt, 2 dt, ...)."""
+
+    method: str
+    episode: int
+    world: int
+    start_pose: np.ndarray  # [3] (x, y, yaw)
+    poses: np.ndarray  # [T, 6]
+    acc_z: np.ndarray  # [T * substeps] 100 Hz vertical acceleration
+    goal_index: np.ndarray  # [T]
+    actions: np.ndarray  # [T, 4]
+    end: str  # "arrived", "failure", "timeout", "left_map" or "unfinished"
+    failure: dict | None  # {"kind", "time", "x", "y"} of the first failure
+    metrics: dict
+    frames: np.ndarray | None = None  # [T, H, W, 3] for the video worlds
+
+
+@dataclass
+class RouteResult:
+    route: str
+    methods: list[dict]
+    episodes: int
+    traces: list[EpisodeTrace]
+    aggregate: dict  # method name -> metrics.aggregate(...)
+    goals: GoalSet
+    info: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"route": self.route, "episodes": self.episodes, "methods": self.methods, "info": self.info,
+                "aggregate": self.aggregate,
+                "per_episode": [{"method": t.method, "episode": t.episode, "world": t.world, "end": t.end,
+                                 "failure": t.failure, "start_pose": [float(v) for v in t.start_pose],
+                                 **t.metrics} for t in self.traces]}
+
+
+def start_poses(route, episodes: int, seed: int, lateral_m: float, yaw_rad: float) -> np.ndarray:
+    """[E, 3] start poses: the route start shifted sideways and turned by seeded uniform noise."""
+    x, y, yaw = route.start_pose
+    out = []
+    for e in range(episodes):
+        rng = np.random.default_rng([seed, e])
+        lat, dyaw = rng.uniform(-1, 1) * lateral_m, rng.uniform(-1, 1) * yaw_rad
+        out.append([x - np.sin(yaw) * lat, y + np.cos(yaw) * lat, yaw + dyaw])
+    return np.asarray(out, np.float32)
+
+
+def _end_of(out, i, w) -> tuple[str, dict | None]:
+    failed = out["failed"][i, w]
+    if failed.any():
+        j = int(np.argmin(np.where(out["failure_time"][i, w] >= 0, out["failure_time"][i, w], np.inf)))
+        p = out["pose"][i, w]
+        return "failure", {"kind": FAILURES[j], "time": float(out["failure_time"][i, w, j]), "x": float(p[0]),
+                           "y": float(p[1])}
+    if out["arrived"][i, w]:
+        return "arrived", None
+    return "timeout", None
+
+
+def run_route(route_name: str, methods, params, encoder, proprio_stats, goals: GoalSet, episodes: int,
+              planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
+              start_lateral_m: float = 0.3, start_yaw_rad: float = 0.1, chunk_steps: int = 20,
+              video_episode: int | None = 0, env_cfg: EnvConfig | None = None, time_limit_s: float | None = None,
+              log=print) -> RouteResult:
+    """``episodes`` paired episodes of every method (``params``: one entry per method, None for the
+    reference controllers) on one route; returns traces, per-episode metrics and their aggregates.
+    ``time_limit_s`` overrides the route's time limit (episodes end there; success must come before)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    methods = list(methods)
+    loop_cfg = loop_cfg or LoopConfig()
+    route = load_route(route_name)
+    if time_limit_s is not None:
+        route = dataclasses.replace(route, time_limit_s=float(time_limit_s))
+    cfg = dataclasses.replace(env_cfg or EnvConfig(), start=route_name, start_mode="route_start",
+                              episode_seconds=float(route.time_limit_s))
+    b = len(methods) * episodes
+    t_setup = time.perf_counter()
+    env = RoughTerrainEnv(cfg, num_worlds=b)
+    benv = BatchedEnv(env)
+    dt = cfg.control_dt
+    starts = start_poses(route, episodes, seed, start_lateral_m, start_yaw_rad)
+    world_starts = np.tile(starts, (len(methods), 1))
+    route_id = env.route_names.index(route_name)
+    state = benv.reset_at(jax.random.split(jax.random.key(seed), b), jnp.asarray(world_starts),
+                          jnp.full(b, route_id, jnp.int32))
+    tokens = goals.tokens(encoder)
+    g = len(goals.xy)
+    video = [] if video_episode is None else [m * episodes + video_episode for m in range(len(methods))]
+    loop = ClosedLoop(benv, encoder, methods, [episodes] * len(methods), planner_cfg, loop_cfg,
+                      np.broadcast_to(tokens, (b,) + tokens.shape), np.broadcast_to(goals.xy, (b, g, 2)),
+                      np.full(b, g), proprio_stats, video_worlds=video)
+    ls = loop.init(state, jax.random.key(seed + 1))
+    run = loop.make_run(chunk_steps)
+    names = loop.method_of_world()
+    max_steps = int(np.ceil(route.time_limit_s / dt)) + 1
+    logs: list[dict] = []
+    end_step = np.full(b, -1)
+    compile_s, t0, steps = None, time.perf_counter(), 0
+    log(f"[eval {route_name}] {len(methods)} methods x {episodes} episodes = {b} worlds, "
+        f"{planner_cfg.num_candidates} candidates x {planner_cfg.iterations} iterations, replan every "
+        f"{loop_cfg.replan_every} steps; up to {route.time_limit_s:g} s simulated")
+    while (end_step < 0).any() and steps < max_steps:
+        tc = time.perf_counter()
+        ls, out = run(params, ls)
+        out = jax.device_get(out)
+        if compile_s is None:
+            compile_s = time.perf_counter() - tc
+        done = out["done"] & (out["episode"] == 0)
+        for w in np.flatnonzero(end_step < 0):
+            if done[:, w].any():
+                end_step[w] = steps + int(np.argmax(done[:, w]))
+        logs.append(out)
+        steps += chunk_steps
+        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {int((end_step >= 0).sum())}/{b}  "
+            f"({time.perf_counter() - t0:.0f} s wall, {time.perf_counter() - tc:.1f} s this chunk)")
+    cat = {k: np.concatenate([o[k] for o in logs]) for k in logs[0]}
+    traces = []
+    for w in range(b):
+        m_i, e = divmod(w, episodes)
+        t_end = end_step[w] if end_step[w] >= 0 else len(cat["pose"]) - 1
+        sl = slice(0, t_end + 1)
+        end, failure = _end_of(cat, t_end, w) if end_step[w] >= 0 else ("unfinished", None)
+        if end == "timeout" and cat["time"][t_end, w] < route.time_limit_s - dt:
+            end = "left_map"  # the env also ends an episode at the map's edge
+        ftimes = None
+        if failure:  # every kind that fired, with its time
+            ftimes = {k: float(cat["failure_time"][t_end, w, j]) for j, k in enumerate(FAILURES)
+                      if cat["failed"][t_end, w, j]}
+        metrics = episode_metrics(cat["pose"][sl, w], cat["acc_z"][sl, w].reshape(-1), route, ftimes, dt=dt,
+                                  success_radius=cfg.goal_radius, t0=dt)
+        frames = None
+        if w in video:
+            frames = cat["rgb"][sl, video.index(w)]
+        traces.append(EpisodeTrace(names[w], e, w, world_starts[w], cat["pose"][sl, w], cat["acc_z"][sl, w].reshape(-1),
+                                   cat["goal_index"][sl, w], cat["action"][sl, w], end, failure, metrics, frames))
+    agg = {m.name: aggregate([t.metrics for t in traces if t.method == m.name]) for m in methods}
+    wall = time.perf_counter() - t0
+    info = {"worlds": b, "control_steps": steps, "wall_s": round(wall, 1), "compile_s": round(compile_s or 0, 1),
+            "setup_s": round(t0 - t_setup, 1), "env_steps_per_s": round(steps * b / wall, 1),
+            "planner": dataclasses.asdict(planner_cfg), "loop": dataclasses.asdict(loop_cfg),
+            "start_noise": {"lateral_m": start_lateral_m, "yaw_rad": start_yaw_rad}, "seed": seed,
+            "time_limit_s": route.time_limit_s,
+            "goals": {"count": g, "spacing_m": goals.spacing_m,
+                      "rule": f"next goal when the privileged position is within {loop_cfg.goal_radius:g} m "
+                              "of the current goal's recorded position (one per control step)"}}
+    mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if m.kind == "model" else None,
+              "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]
+    return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info)

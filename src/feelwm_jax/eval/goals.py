@@ -1,0 +1,151 @@
+"""Goal images from a reference traversal (the paper's single human-driven pass).
+
+The privileged reference-line follower (``sim.explore.reference_action``) drives each route's safe line
+once from the route start; the camera frame is kept every ``spacing_m`` metres of driven path, plus the
+frame where the traversal reached the final goal (the env ends it within ``EnvConfig.goal_radius`` of the
+final goal). Episodes then follow these goals in order (``eval.metrics.advance_goal``: the next goal once
+the robot is within the loop's goal radius of the current one's recorded position).
+
+All routes are driven at once, one world each, in compiled chunks. A traversal that fails (the reference
+line is meant to be safe) or runs out of time raises: its goals would be wrong.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from feelwm_jax.encoders import preprocess
+from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+
+
+@dataclass
+class GoalSet:
+    """The goals of one route: positions, headings and the camera frames taken there."""
+
+    route: str
+    xy: np.ndarray  # [G, 2] recorded positions (the goal-advance rule uses these)
+    yaw: np.ndarray  # [G]
+    rgb: np.ndarray  # [G, H, W, 3] uint8
+    depth: np.ndarray  # [G, H, W] float32 metres
+    arc_m: np.ndarray  # [G] driven distance at each goal
+    spacing_m: float
+    traversal_xy: np.ndarray  # [T, 2] the whole reference traversal
+    traversal_s: float  # its duration
+
+    def tokens(self, encoder) -> np.ndarray:
+        """Encoded goal frames [G, N, E]."""
+        return np.asarray(encoder.encode(encoder.params, preprocess.rgbd(jnp.asarray(self.rgb),
+                                                                          jnp.asarray(self.depth))))
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(tmp, route=self.route, xy=self.xy, yaw=self.yaw, rgb=self.rgb, depth=self.depth,
+                            arc_m=self.arc_m, spacing_m=self.spacing_m, traversal_xy=self.traversal_xy,
+                            traversal_s=self.traversal_s)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path) -> GoalSet:
+        with np.load(path) as z:
+            return cls(str(z["route"]), z["xy"], z["yaw"], z["rgb"], z["depth"], z["arc_m"], float(z["spacing_m"]),
+                       z["traversal_xy"], float(z["traversal_s"]))
+
+
+def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Indices of the frames every ``spacing_m`` of driven path along ``xy`` [T, 2], ending with the last
+    frame; a spaced goal closer than half a spacing to the last one is dropped."""
+    if spacing_m <= 0:
+        raise ValueError(f"goal spacing must be positive, got {spacing_m}")
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    marks = np.arange(spacing_m, arc[-1] - 0.5 * spacing_m, spacing_m)
+    idx = np.searchsorted(arc, marks)
+    return np.concatenate([idx, [len(xy) - 1]]).astype(np.int64)
+
+
+def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: EnvConfig | None = None,
+                 chunk_steps: int = 50, log=print) -> dict[str, GoalSet]:
+    """Drive every route's reference line once (one world per route) and keep its goal frames."""
+    from feelwm_jax.sim.explore import make_drive_chunk, reference_action
+    from feelwm_jax.sim.routes import load_route
+
+    routes = list(routes)
+    rs = [load_route(r) for r in routes]
+    limit = max(r.time_limit_s for r in rs)
+    base = env_cfg or EnvConfig()
+    import dataclasses
+
+    cfg = dataclasses.replace(base, start="all", episode_seconds=limit)
+    env = RoughTerrainEnv(cfg, num_worlds=len(routes))
+    missing = [r for r in routes if r not in env.route_names]
+    if missing:
+        raise ValueError(f"routes {missing} are not in world {cfg.world} ({', '.join(env.route_names)})")
+    benv = BatchedEnv(env)
+    poses = jnp.asarray([r.start_pose for r in rs], jnp.float32)
+    route_ids = jnp.asarray([env.route_names.index(r) for r in routes], jnp.int32)
+    state = benv.reset_at(jax.random.split(jax.random.key(0), len(routes)), poses, route_ids)
+    policy = lambda p, s: reference_action(env, p, s, speed)  # noqa: E731
+    chunk = make_drive_chunk(benv, chunk_steps, policy=policy, render=True)
+    pstate = jnp.zeros(len(routes))
+    rgb0, depth0 = (np.asarray(a) for a in benv.render(state))
+    frames = {"rgb": [rgb0[None]], "depth": [depth0[None]], "pose": [np.asarray(state.obs["pose"])[None]]}
+    end = [None] * len(routes)
+    failed_at = [None] * len(routes)
+    t0, steps = time.perf_counter(), 0
+    max_steps = int(np.ceil(limit / cfg.control_dt))
+    while any(e is None for e in end) and steps < max_steps:
+        state, pstate, out = chunk(state, pstate)
+        out = jax.device_get(out)
+        for k in ("rgb", "depth", "pose"):
+            frames[k].append(out[k])
+        for w in range(len(routes)):
+            if end[w] is None and out["done"][:, w].any():
+                i = int(np.argmax(out["done"][:, w]))
+                end[w] = steps + i + 1  # index into frames (frame 0 is the start)
+                if out["failed"][i, w].any():
+                    failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
+                elif not out["arrived"][i, w]:
+                    failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
+        steps += chunk_steps
+        log(f"[goals] reference traversal {steps * cfg.control_dt:5.1f} s simulated, "
+            f"{sum(e is not None for e in end)}/{len(routes)} routes done, {time.perf_counter() - t0:.0f} s wall")
+    cat = {k: np.concatenate(v) for k, v in frames.items()}
+    out_sets = {}
+    for w, name in enumerate(routes):
+        if end[w] is None or failed_at[w]:
+            why = failed_at[w] or ["time limit"]
+            raise RuntimeError(f"the reference traversal of route {name} failed ({', '.join(why)}): its goal frames "
+                               "would be wrong; check the route's reference line")
+        xy = cat["pose"][: end[w] + 1, w, :2]
+        idx = select_goal_frames(xy, spacing_m)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        out_sets[name] = GoalSet(name, xy[idx].astype(np.float32), cat["pose"][idx, w, 5].astype(np.float32),
+                                 cat["rgb"][idx, w], cat["depth"][idx, w].astype(np.float32),
+                                 arc[idx].astype(np.float32), float(spacing_m), xy.astype(np.float32),
+                                 float(end[w] * cfg.control_dt))
+        log(f"[goals] {name}: {len(idx)} goals every {spacing_m:g} m over {arc[-1]:.1f} m driven "
+            f"in {end[w] * cfg.control_dt:.1f} s")
+    return out_sets
+
+
+def load_or_record_goals(cache_dir, routes, spacing_m: float = 3.0, speed: float = 0.6,
+                         env_cfg: EnvConfig | None = None, log=print) -> dict[str, GoalSet]:
+    """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones."""
+    cache_dir = Path(cache_dir)
+    path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"  # noqa: E731
+    have = {r: GoalSet.load(path(r)) for r in routes if path(r).exists()}
+    todo = [r for r in routes if r not in have]
+    if todo:
+        for name, gs in record_goals(todo, spacing_m, speed, env_cfg, log=log).items():
+            gs.save(path(name))
+            have[name] = gs
+    return {r: have[r] for r in routes}

@@ -1,0 +1,121 @@
+"""The closed-loop experiment as steps a script or the demo chains: train (or reuse) the three model
+variants on a dataset, record goal images, run every compared method on each route, write the report.
+
+Compared methods (the paper's Table 2 plus our ablation and two controllers that need no model):
+
+* ``Visual-only WM`` -- goal similarity alone (it has no failure-risk head);
+* ``Feel-WM w/o prop.`` -- risk and proprio heads, no proprio input, lambda_fail = 1;
+* ``Feel-WM`` -- lambda_fail = 1;
+* ``Feel-WM (lambda_fail=0)`` -- the same Feel-WM checkpoint scoring goal similarity alone;
+* ``Reference follower`` -- privileged pure pursuit along the route's safe line (an upper bound);
+* ``Straight to goal`` -- pure pursuit toward the current goal's position (what ignoring terrain gives).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from feelwm_jax import plan as plan_mod
+from feelwm_jax.eval.closed_loop import LoopConfig, Method
+from feelwm_jax.eval.models import LoadedModel, load_model
+
+VARIANT_ORDER = ("visual", "noprop", "full")
+CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to goal", "straight"))
+
+
+def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
+                   variants=VARIANT_ORDER, log=print) -> dict[str, Path]:
+    """Train each variant on ``dataset`` into ``runs_dir/<variant>`` (``feelwm train``), reusing a run that
+    already finished with the same step count and resuming one that was interrupted."""
+    from feelwm_jax import checkpoint
+    from feelwm_jax.cli import main as feelwm
+
+    runs_dir = Path(runs_dir)
+    out = {}
+    for v in variants:
+        run = runs_dir / v
+        summary = run / "summary.json"
+        if summary.exists() and json.loads(summary.read_text()).get("steps") == steps:
+            log(f"[train] reusing {run} ({steps} steps)")
+            out[v] = run
+            continue
+        args = ["train", "--dataset", str(dataset), "--preset", preset, "--variant", v, "--steps", str(steps),
+                "--out", str(run), "--seed", str(seed), "--log-every", str(max(1, steps // 10)),
+                "--checkpoint-every", str(max(1, steps // 4)), "--eval-batches", "2"]
+        if batch_size:
+            args += ["--batch-size", str(batch_size)]
+        if checkpoint.latest_checkpoint(run / "checkpoints") is not None:
+            args.append("--resume")
+        t0 = time.perf_counter()
+        log(f"[train] {v}: {steps} steps at preset {preset} -> {run}")
+        rc = feelwm(args)
+        if rc != 0:
+            raise RuntimeError(f"training the {v} variant failed (exit code {rc}); see the output above")
+        log(f"[train] {v} done in {time.perf_counter() - t0:.0f} s")
+        out[v] = run
+    return out
+
+
+def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
+    """(methods, params) in the table's order, from loaded models keyed by variant."""
+    methods, params = [], []
+    names = {"visual": "Visual-only WM", "noprop": "Feel-WM w/o prop.", "full": "Feel-WM"}
+    for v in VARIANT_ORDER:
+        if v in models:
+            m = models[v]
+            methods.append(Method(names[v], "model", m.model_cfg, 1.0))
+            params.append(m.params)
+    if "full" in models:
+        methods.append(Method("Feel-WM (lambda_fail=0)", "model", models["full"].model_cfg, 0.0))
+        params.append(models["full"].params)
+    if controllers:
+        methods += list(CONTROLLERS)
+        params += [None] * len(CONTROLLERS)
+    return methods, tuple(params)
+
+
+def shared_encoder(models: dict[str, LoadedModel]):
+    """The one encoder every model was trained with (they share the camera tokens of the loop)."""
+    descs = {json.dumps({k: v for k, v in m.encoder_desc.items() if k != "weights"}, sort_keys=True)
+             for m in models.values()}
+    if len(descs) > 1:
+        raise ValueError("the models were trained with different encoders; evaluate them separately")
+    first = next(iter(models.values()))
+    return first.encoder, first.proprio_stats
+
+
+def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
+                    planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
+                    goal_spacing_m: float = 3.0, goals_dir=None, title: str = "Closed-loop navigation",
+                    notes=(), log=print):
+    """Run every method on every route and write the report folder ``out``; returns the RouteResults."""
+    from feelwm_jax.eval.episodes import run_route
+    from feelwm_jax.eval.goals import load_or_record_goals
+    from feelwm_jax.eval.report import format_table, write_report
+    from feelwm_jax.sim.world import build_world
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m, log=log)
+    results = []
+    for r in routes:
+        res = run_route(r, methods, params, encoder, proprio_stats, goals[r], episodes, planner_cfg, loop_cfg,
+                        seed=seed, log=log)
+        results.append(res)
+        # Written after every route, so a crash later keeps what was measured.
+        write_report(out, results, build_world().terrain, title=title, notes=list(notes))
+        log(format_table(res))
+    return results
+
+
+def load_variants(runs: dict[str, Path]) -> dict[str, LoadedModel]:
+    return {v: load_model(p) for v, p in runs.items()}
+
+
+def planner_for(model_cfg, candidates: int, iterations: int) -> plan_mod.PlannerConfig:
+    pcfg = dataclasses.replace(plan_mod.PlannerConfig(), num_candidates=candidates, iterations=iterations)
+    plan_mod.check_planner_matches_model(pcfg, model_cfg)
+    return pcfg
