@@ -72,25 +72,38 @@ def test_actions_follow_the_plan_between_replans(loop_run):
     assert np.all(moved < 1.0)  # at most 1 m/s for 0.6 s
 
 
-def test_reference_controllers_drive_toward_their_targets(loop_run):
+def _pursuit_action(line, pose, lookahead, speed, cfg):
+    """Pure pursuit of the point ``lookahead`` m past the closest point of polyline ``line``, by hand."""
     from feelwm_jax.sim import control as ctl
 
+    line = np.asarray(line, np.float64)
+    seg = np.diff(line, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    t = np.clip(np.sum((pose[:2] - line[:-1]) * seg, 1) / seg_len**2, 0, 1)
+    k = int(np.argmin(np.linalg.norm(line[:-1] + t[:, None] * seg - pose[:2], axis=1)))
+    s = min(cum[k] + t[k] * seg_len[k] + lookahead, cum[-1])
+    j = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
+    target = line[j] + (s - cum[j]) / seg_len[j] * seg[j]
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    v, om = ctl.pursue_point(f32(pose[:2]), f32(pose[5]), f32(target), f32(speed), cfg.control)
+    return np.asarray(ctl.twist_to_pose_change(v, om, f32(cfg.control_dt)))
+
+
+def test_reference_controllers_pursue_their_lines(loop_run):
     loop, _, _, _, log, route = loop_run
     cfg = loop.env.cfg
     ref_w, straight_w = WORLDS[0], WORLDS[0] + 1
-    # Straight to goal: pure pursuit of the current goal at the baseline speed, from the pose before the step.
+    # From the pose before each step: the follower pursues the safe reference line, straight-to-goal the
+    # route's goal line (on park the two lines coincide; forest and hill detour), both at the baseline speed.
     for i in range(1, STEPS):
-        pose = log["pose"][i - 1, straight_w]
-        goal = np.asarray(route.goals[log["goal_index"][i - 1, straight_w]], np.float32)
-        v, om = ctl.pursue_point(jnp.asarray(pose[:2]), jnp.asarray(pose[5]), jnp.asarray(goal),
-                                 jnp.asarray(loop.cfg.baseline_speed), cfg.control)
-        expect = ctl.twist_to_pose_change(v, om, jnp.asarray(cfg.control_dt))
-        np.testing.assert_allclose(log["action"][i, straight_w], np.asarray(expect), atol=1e-5)
-    # Both controllers move forward along the route; the model's plan rates are not used by them.
+        for w, line in ((ref_w, route.reference), (straight_w, route.goals)):
+            pose = log["pose"][i - 1, w].astype(np.float64)
+            expect = _pursuit_action(line, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)
+            np.testing.assert_allclose(log["action"][i, w], expect, atol=1e-4)
     for w in (ref_w, straight_w):
         assert log["pose"][-1, w, 0] > log["pose"][0, w, 0]
         assert np.all(log["action"][:, w, 0] > 0)
-    assert not np.allclose(log["action"][:, ref_w], log["action"][:, straight_w])
     # Camera frames of the requested worlds are logged.
     assert log["rgb"].shape == (STEPS, 2, *cfg.camera_size, 3) and log["rgb"].dtype == np.uint8
 

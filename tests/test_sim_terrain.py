@@ -127,3 +127,19 @@ def test_map_png_is_written(offroad, tmp_path):
 
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 1000
+
+
+def test_route_section_ends_at_a_goal_with_a_scaled_time_limit():
+    forest = R.load_route("forest")
+    cut = R.section(forest, 1)
+    assert cut.name == "forest-to-goal1" and cut.goals == forest.goals[:2]
+    assert cut.reference[-1] == forest.goals[1] and cut.reference == forest.reference[: len(cut.reference)]
+    assert 15 < cut.length < forest.length
+    assert cut.time_limit_s == np.ceil(forest.time_limit_s * cut.length / forest.length)
+    for bad in (0, len(forest.goals)):
+        with pytest.raises(ValueError, match="section"):
+            R.section(forest, bad)
+    from feelwm_jax.sim.world import build_world, with_routes
+
+    w = with_routes(build_world(), cut)
+    assert cut.name in w.routes and set(build_world().routes) < set(w.routes) and w.xml == build_world().xml

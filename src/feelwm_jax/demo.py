@@ -23,10 +23,11 @@ class DemoConfig:
     encoder: str = "patch_dct"
     collect_episodes: int = 32
     collect_seconds: float = 20.0
-    collect_worlds: int = 32
-    train_steps: int = 120
+    collect_worlds: int = 16
+    train_steps: int = 100
     batch_size: int = 8
     route: str = "forest"
+    until_goal: int | None = 1  # the forest route's first 20 m (rock detour included), to fit the time budget
     episodes: int = 2  # per method
     candidates: int = 16
     iterations: int = 1
@@ -41,6 +42,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict:
     from feelwm_jax.data.dataset import build_dataset
     from feelwm_jax.eval import pipeline
     from feelwm_jax.eval.report import format_table
+    from feelwm_jax.sim.routes import load_route, section
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -75,14 +77,17 @@ def run_demo(cfg: DemoConfig, log=print) -> dict:
     methods, params = pipeline.compared_methods(models)
     encoder, stats = pipeline.shared_encoder(models)
     pcfg = pipeline.planner_for(models["full"].model_cfg, cfg.candidates, cfg.iterations)
-    log(f"[demo] 4-5/5 goal images on {cfg.route}, then {len(methods)} methods x {cfg.episodes} episodes "
-        f"-> {out / 'report'}")
+    route = load_route(cfg.route)
+    if cfg.until_goal is not None:
+        route = section(route, cfg.until_goal)
+    log(f"[demo] 4-5/5 goal images on {route.name} ({route.length:.0f} m), then {len(methods)} methods x "
+        f"{cfg.episodes} episodes -> {out / 'report'}")
     t = time.perf_counter()
     notes = [f"`feelwm demo`: {summary['episodes']} collected episodes, {cfg.train_steps} training steps per "
              f"variant at batch {cfg.batch_size} ({cfg.preset} preset): a very small run, so the models are weak "
              "and the numbers are what they are",
              f"planner: {cfg.candidates} candidates x {cfg.iterations} CEM iteration(s) (paper: 64 x 2)"]
-    results = pipeline.evaluate_routes(methods, params, encoder, stats, [cfg.route], cfg.episodes, out / "report",
+    results = pipeline.evaluate_routes(methods, params, encoder, stats, [route], cfg.episodes, out / "report",
                                        pcfg, seed=cfg.seed, goal_spacing_m=cfg.goal_spacing_m,
                                        goals_dir=out / "goals", title="feelwm demo", notes=notes, log=log)
     stage("evaluate", t)

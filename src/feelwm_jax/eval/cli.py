@@ -41,13 +41,26 @@ def cmd_eval_closed_loop(args) -> int:
     pcfg = planner_for(models[0].model_cfg, args.candidates, args.iterations)
     notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models)}",
              f"encoder: {models[0].encoder.spec.name}; dataset {models[0].dataset}"]
-    results = evaluate_routes(methods, tuple(params), models[0].encoder, models[0].proprio_stats, args.route,
+    results = evaluate_routes(methods, tuple(params), models[0].encoder, models[0].proprio_stats,
+                              routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
-                              goals_dir=args.goals_dir, notes=notes)
+                              goals_dir=args.goals_dir, notes=notes,
+                              time_limit_s=args.time_limit)
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
     return 0
+
+
+def routes_for(names, until_goal: int | None):
+    """Routes by name, or their sections up to route goal ``until_goal``."""
+    from feelwm_jax.sim.routes import load_route, section
+
+    try:
+        routes = [load_route(n) for n in names]
+        return routes if until_goal is None else [section(r, until_goal) for r in routes]
+    except ValueError as e:  # SpecError is a ValueError
+        raise SystemExit(f"error: {e}") from e
 
 
 def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> None:
@@ -58,6 +71,9 @@ def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> Non
     p.add_argument("--goal-radius", type=float, default=1.0, help="m: advance to the next goal within this")
     p.add_argument("--goal-spacing", type=float, default=3.0, help="m of reference traversal between goal images")
     p.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
+    p.add_argument("--time-limit", type=float, default=None, help="s: override the routes' time limits")
+    p.add_argument("--until-goal", type=int, default=None, help="drive each route only up to this route goal "
+                   "(routes.section: its reference line and goals up to there, time limit scaled by length)")
     p.add_argument("--seed", type=int, default=0)
 
 

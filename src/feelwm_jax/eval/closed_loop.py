@@ -6,7 +6,8 @@ The B worlds are split between *methods* that share one physics batch (physics c
 
 * ``model``: a world model plans with the CEM (its own parameters, variant flags and ``lambda_fail``);
 * ``reference``: the privileged reference-line follower (pure pursuit along the route's safe line);
-* ``straight``: pure pursuit straight toward the current goal position (what ignoring terrain gives).
+* ``straight``: pure pursuit along the straight lines between the route's goal points (the route file's
+  ``goals``; what ignoring terrain gives: these lines cross the hazards the reference line avoids).
 
 Every control step: worlds whose episode ended start over (with a fresh context and the first goal); at
 every ``replan_every``-th step each model method plans for its worlds (one ``lax.cond`` on the shared step
@@ -186,18 +187,20 @@ class ClosedLoop:
                 rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i]))
         return rates
 
-    def _controller_actions(self, state: State, goal_index):
-        """Actions [B, 4] of the reference-line follower and of straight-to-goal pursuit, for every world."""
+    def _controller_actions(self, state: State):
+        """Actions [B, 4] of the reference-line follower and of straight-line pursuit, for every world."""
         env, cfg = self.env, self.cfg
         ref = jax.vmap(lambda s: reference_action(env, None, s, cfg.baseline_speed, cfg.lookahead)[0])(state)
-        pose = state.obs["pose"]
-        goal = self.goal_xy[jnp.arange(self.benv.num_worlds), goal_index]
 
-        def straight(p, g):
-            v, omega = ctl.pursue_point(p[:2], p[5], g, jnp.asarray(cfg.baseline_speed), env.cfg.control)
+        def straight(s):
+            pose, route = s.obs["pose"], s.info["route"]
+            pts, n = env.goal_points[route], env.goal_counts[route]
+            along, _, _ = ctl.project_on_polyline(pts, n, pose[:2])
+            target, _ = ctl.point_at_arclength(pts, n, along + cfg.lookahead)
+            v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(cfg.baseline_speed), env.cfg.control)
             return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
-        return ref, jax.vmap(straight)(pose, goal)
+        return ref, jax.vmap(straight)(state)
 
     def step(self, params, ls: LoopState):
         """One control step for all worlds (the scan body; also callable on its own)."""
@@ -222,7 +225,7 @@ class ClosedLoop:
         planned = plan_mod.to_actions(rates, self.pcfg)[:, k]
         action = planned
         if any(m.kind != "model" for m in self.methods):  # static: no controller work for model-only batches
-            ref, straight = self._controller_actions(state, ls.goal_index)
+            ref, straight = self._controller_actions(state)
             kid = self.kind_id[:, None]
             action = jnp.where(kid == 0, planned, jnp.where(kid == 1, ref, straight))
         state = jax.vmap(env.step)(state, action)

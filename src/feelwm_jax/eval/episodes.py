@@ -21,7 +21,8 @@ from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
-from feelwm_jax.sim.routes import load_route
+from feelwm_jax.sim.routes import Route, as_route
+from feelwm_jax.sim.world import build_world, with_routes
 
 
 @dataclass
@@ -51,9 +52,14 @@ class RouteResult:
     aggregate: dict  # method name -> metrics.aggregate(...)
     goals: GoalSet
     info: dict = field(default_factory=dict)
+    route_spec: Route | None = None  # the route driven (a section's reference and goals are not in a file)
 
     def to_json(self) -> dict:
-        return {"route": self.route, "episodes": self.episodes, "methods": self.methods, "info": self.info,
+        spec = {} if self.route_spec is None else {
+            "reference": [list(p) for p in self.route_spec.reference],
+            "route_goals": [list(p) for p in self.route_spec.goals],
+            "time_limit_s": self.route_spec.time_limit_s, "length_m": self.route_spec.length}
+        return {"route": self.route, **spec, "episodes": self.episodes, "methods": self.methods, "info": self.info,
                 "aggregate": self.aggregate,
                 "per_episode": [{"method": t.method, "episode": t.episode, "world": t.world, "end": t.end,
                                  "failure": t.failure, "start_pose": [float(v) for v in t.start_pose],
@@ -83,26 +89,29 @@ def _end_of(out, i, w) -> tuple[str, dict | None]:
     return "timeout", None
 
 
-def run_route(route_name: str, methods, params, encoder, proprio_stats, goals: GoalSet, episodes: int,
+def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, episodes: int,
               planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
               start_lateral_m: float = 0.3, start_yaw_rad: float = 0.1, chunk_steps: int = 20,
               video_episode: int | None = 0, env_cfg: EnvConfig | None = None, time_limit_s: float | None = None,
               log=print) -> RouteResult:
     """``episodes`` paired episodes of every method (``params``: one entry per method, None for the
     reference controllers) on one route; returns traces, per-episode metrics and their aggregates.
-    ``time_limit_s`` overrides the route's time limit (episodes end there; success must come before)."""
+    ``route``: a name or a Route (e.g. a ``routes.section``). ``time_limit_s`` overrides the route's time
+    limit (episodes end there; success must come before)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     methods = list(methods)
     loop_cfg = loop_cfg or LoopConfig()
-    route = load_route(route_name)
+    route = as_route(route)
+    route_name = route.name
     if time_limit_s is not None:
         route = dataclasses.replace(route, time_limit_s=float(time_limit_s))
     cfg = dataclasses.replace(env_cfg or EnvConfig(), start=route_name, start_mode="route_start",
                               episode_seconds=float(route.time_limit_s))
     b = len(methods) * episodes
     t_setup = time.perf_counter()
-    env = RoughTerrainEnv(cfg, num_worlds=b)
+    world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), route)
+    env = RoughTerrainEnv(cfg, num_worlds=b, world=world)
     benv = BatchedEnv(env)
     dt = cfg.control_dt
     starts = start_poses(route, episodes, seed, start_lateral_m, start_yaw_rad)
@@ -172,4 +181,4 @@ def run_route(route_name: str, methods, params, encoder, proprio_stats, goals: G
                               "of the current goal's recorded position (one per control step)"}}
     mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if m.kind == "model" else None,
               "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]
-    return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info)
+    return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info, route)

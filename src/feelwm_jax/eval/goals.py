@@ -12,6 +12,7 @@ line is meant to be safe) or runs out of time raises: its goals would be wrong.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,16 +77,15 @@ def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: En
                  chunk_steps: int = 50, log=print) -> dict[str, GoalSet]:
     """Drive every route's reference line once (one world per route) and keep its goal frames."""
     from feelwm_jax.sim.explore import make_drive_chunk, reference_action
-    from feelwm_jax.sim.routes import load_route
+    from feelwm_jax.sim.routes import as_route
+    from feelwm_jax.sim.world import build_world, with_routes
 
-    routes = list(routes)
-    rs = [load_route(r) for r in routes]
+    rs = [as_route(r) for r in routes]
+    routes = [r.name for r in rs]
     limit = max(r.time_limit_s for r in rs)
-    base = env_cfg or EnvConfig()
-    import dataclasses
-
-    cfg = dataclasses.replace(base, start="all", episode_seconds=limit)
-    env = RoughTerrainEnv(cfg, num_worlds=len(routes))
+    cfg = dataclasses.replace(env_cfg or EnvConfig(), start="all", episode_seconds=limit)
+    world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), *rs)
+    env = RoughTerrainEnv(cfg, num_worlds=len(routes), world=world)
     missing = [r for r in routes if r not in env.route_names]
     if missing:
         raise ValueError(f"routes {missing} are not in world {cfg.world} ({', '.join(env.route_names)})")
@@ -139,13 +139,18 @@ def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: En
 
 def load_or_record_goals(cache_dir, routes, spacing_m: float = 3.0, speed: float = 0.6,
                          env_cfg: EnvConfig | None = None, log=print) -> dict[str, GoalSet]:
-    """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones."""
+    """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones.
+    ``routes``: names or Route objects (e.g. ``routes.section``s); the result is keyed by route name."""
+    from feelwm_jax.sim.routes import as_route
+
+    by_name = {r.name: r for r in (as_route(x) for x in routes)}
+    routes = list(by_name)
     cache_dir = Path(cache_dir)
     path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"  # noqa: E731
     have = {r: GoalSet.load(path(r)) for r in routes if path(r).exists()}
     todo = [r for r in routes if r not in have]
     if todo:
-        for name, gs in record_goals(todo, spacing_m, speed, env_cfg, log=log).items():
+        for name, gs in record_goals([by_name[r] for r in todo], spacing_m, speed, env_cfg, log=log).items():
             gs.save(path(name))
             have[name] = gs
     return {r: have[r] for r in routes}

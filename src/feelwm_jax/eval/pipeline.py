@@ -8,7 +8,8 @@ Compared methods (the paper's Table 2 plus our ablation and two controllers that
 * ``Feel-WM`` -- lambda_fail = 1;
 * ``Feel-WM (lambda_fail=0)`` -- the same Feel-WM checkpoint scoring goal similarity alone;
 * ``Reference follower`` -- privileged pure pursuit along the route's safe line (an upper bound);
-* ``Straight to goal`` -- pure pursuit toward the current goal's position (what ignoring terrain gives).
+* ``Straight to goal`` -- pure pursuit along the straight lines between the route's goal points (what
+  ignoring terrain gives: those lines cross the hazards that the reference line detours around).
 """
 
 from __future__ import annotations
@@ -90,20 +91,22 @@ def shared_encoder(models: dict[str, LoadedModel]):
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
                     goal_spacing_m: float = 3.0, goals_dir=None, title: str = "Closed-loop navigation",
-                    notes=(), log=print):
+                    notes=(), time_limit_s: float | None = None, log=print):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults."""
     from feelwm_jax.eval.episodes import run_route
     from feelwm_jax.eval.goals import load_or_record_goals
     from feelwm_jax.eval.report import format_table, write_report
+    from feelwm_jax.sim.routes import as_route
     from feelwm_jax.sim.world import build_world
 
+    routes = [as_route(r) for r in routes]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m, log=log)
     results = []
     for r in routes:
-        res = run_route(r, methods, params, encoder, proprio_stats, goals[r], episodes, planner_cfg, loop_cfg,
-                        seed=seed, log=log)
+        res = run_route(r, methods, params, encoder, proprio_stats, goals[r.name], episodes, planner_cfg, loop_cfg,
+                        seed=seed, time_limit_s=time_limit_s, log=log)
         results.append(res)
         # Written after every route, so a crash later keeps what was measured.
         write_report(out, results, build_world().terrain, title=title, notes=list(notes))

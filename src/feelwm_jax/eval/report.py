@@ -204,6 +204,8 @@ def rolling_std(x, window: int) -> np.ndarray:
 def _route_of(r):
     from feelwm_jax.sim.routes import load_route
 
+    if getattr(r, "route_spec", None) is not None:
+        return r.route_spec
     try:
         return load_route(r.route)
     except SpecError:  # not a known route: draw the recorded traversal instead

@@ -7,6 +7,7 @@ learn the detour. Specs live in ``envs/routes/NAME.json``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -37,6 +38,33 @@ class Route:
         """Length of the reference line (m): the denominator of the progress metric."""
         ref = np.asarray(self.reference)
         return float(np.hypot(*np.diff(ref, axis=0).T).sum())
+
+
+def section(route: Route, goal_index: int) -> Route:
+    """The route's first part, ending at goal ``goal_index`` (> 0): its goals up to that one, the reference
+    line up to the closest point to it (then to the goal itself), and the time limit scaled by length."""
+    if not 0 < goal_index < len(route.goals):
+        raise ValueError(f"route {route.name} has goals 0..{len(route.goals) - 1}; a section ends at goal 1 or later, "
+                         f"got {goal_index}")
+    end = np.asarray(route.goals[goal_index])
+    ref = np.asarray(route.reference)
+    # The last reference vertex before the reference passes closest to the goal.
+    a, b = ref[:-1], ref[1:]
+    d = b - a
+    t = np.clip(np.sum((end - a) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-12), 0.0, 1.0)
+    k = int(np.argmin(np.linalg.norm(a + t[:, None] * d - end, axis=1)))
+    pts = [tuple(p) for p in ref[: k + 1].tolist()]
+    if np.linalg.norm(np.asarray(pts[-1]) - end) > 1e-6:
+        pts.append(tuple(end.tolist()))
+    cut = Route(f"{route.name}-to-goal{goal_index}", route.world, route.region, route.goals[: goal_index + 1],
+                tuple(pts), route.time_limit_s, route.path)
+    limit = float(np.ceil(route.time_limit_s * cut.length / route.length))
+    return dataclasses.replace(cut, time_limit_s=limit)
+
+
+def as_route(route) -> Route:
+    """A Route as given, or loaded by name or path."""
+    return route if isinstance(route, Route) else load_route(route)
 
 
 def list_routes() -> list[str]:

@@ -6,6 +6,7 @@ into the compiled model, so the XML stays small and the arrays come straight fro
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -31,6 +32,13 @@ class World:
     @property
     def xml(self) -> str:
         return self._xml  # type: ignore[attr-defined]
+
+
+def with_routes(world: World, *routes) -> World:
+    """The same world with extra routes (e.g. ``routes.section``s) that envs can start on and end at."""
+    out = dataclasses.replace(world, routes={**world.routes, **{r.name: r for r in routes}})
+    object.__setattr__(out, "_xml", world.xml)
+    return out
 
 
 def _obstacle_xml(i: int, g: terrain_mod.Obstacle) -> str:

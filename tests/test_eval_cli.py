@@ -1,0 +1,109 @@
+"""`feelwm eval closed-loop` end to end on a tiny checkpoint: the checkpoint's dataset gives the encoder
+and proprio stats, every method runs paired episodes from the same starts, and the report folder holds
+the tables, figures, video and every metric. Goal frames come from a prepared cache (no traversal)."""
+
+import json
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+from feelwm_jax import checkpoint, cli, train
+from feelwm_jax.config import get_preset
+from feelwm_jax.data.dataset import SCHEMA_VERSION
+from feelwm_jax.eval.episodes import start_poses
+from feelwm_jax.eval.goals import GoalSet
+from feelwm_jax.eval.metrics import CONTINUOUS_METRICS, RATE_METRICS
+from feelwm_jax.eval.models import load_model, resolve_checkpoint
+from feelwm_jax.sim.routes import load_route
+
+STEPS = 20  # one compiled chunk; the time limit ends the episodes before it
+
+
+def _tiny_run(tmp, stats_mean):
+    cfg = get_preset("tiny")
+    cfg = cfg.__class__(**{**cfg.__dict__, "model": cfg.model.__class__(
+        **{**cfg.model.__dict__, "proprio_channels": 21})})
+    ds = tmp / "ds"
+    ds.mkdir()
+    manifest = {"schema_version": SCHEMA_VERSION,
+                "encoder": {"name": "patch_dct", "grid": [2, 2], "tokens_per_frame": 4, "token_dim": 16,
+                            "channels": "rgbd", "weights": None, "fitted_on_this_dataset": False},
+                "proprio_stats": {"mean": [stats_mean] * 21, "std": [2.0] * 21}}
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    state = train.init_train_state(jax.random.key(0), cfg, optax.adam(1e-3))
+    run = tmp / "run"
+    checkpoint.save_checkpoint(run / "checkpoints", state, cfg,
+                               extra={"source": {"kind": "dataset", "path": str(ds)}})
+    return run, ds
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    run, ds = _tiny_run(tmp, 0.5)
+    route = load_route("park")
+    rng = np.random.default_rng(0)
+    goals = GoalSet("park", np.asarray(route.goals, np.float32), np.zeros(len(route.goals), np.float32),
+                    rng.integers(0, 255, (len(route.goals), 64, 64, 3), dtype=np.uint8),
+                    np.full((len(route.goals), 64, 64), 5.0, np.float32), np.arange(len(route.goals), dtype=np.float32),
+                    3.0, np.asarray(route.reference, np.float32), 40.0)
+    goals.save(tmp / "goals" / "goals_park_3m.npz")
+    out = tmp / "report"
+    rc = cli.main(["eval", "closed-loop", "--ckpt", str(run), "--route", "park", "--episodes", "2",
+                   "--candidates", "8", "--iterations", "1", "--lambda-fail", "1", "0", "--time-limit", "0.6",
+                   "--out", str(out), "--goals-dir", str(tmp / "goals")])
+    return rc, out, run, ds
+
+
+def test_model_loads_with_its_datasets_encoder_and_stats(evaluated):
+    _, _, run, ds = evaluated
+    m = load_model(run)
+    assert m.checkpoint == resolve_checkpoint(run) and m.dataset == ds
+    assert (m.encoder.spec.name, m.encoder.spec.tokens_per_frame, m.encoder.spec.token_dim) == ("patch_dct", 4, 16)
+    np.testing.assert_allclose(m.proprio_stats[0], 0.5)
+    np.testing.assert_allclose(m.proprio_stats[1], 2.0)
+
+
+def test_synthetic_checkpoints_are_refused(tmp_path):
+    cfg = get_preset("tiny")
+    state = train.init_train_state(jax.random.key(0), cfg, optax.adam(1e-3))
+    checkpoint.save_checkpoint(tmp_path / "checkpoints", state, cfg, extra={"source": {"kind": "synthetic"}})
+    with pytest.raises(ValueError, match="synthetic"):
+        load_model(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "nothing")
+
+
+def test_every_method_and_metric_is_reported(evaluated):
+    rc, out, _, _ = evaluated
+    assert rc == 0
+    for f in ("report.md", "metrics.json", "trajectories_park.png", "roughness_park.png", "paired_park.mp4",
+              "goals_park.png"):
+        assert (out / f).stat().st_size > 0, f
+    data = json.loads((out / "metrics.json").read_text())
+    (r,) = data["routes"]
+    names = [m["name"] for m in r["methods"]]
+    assert len(names) == 4 and names[-2:] == ["Reference follower", "Straight to goal"]
+    assert [m["lambda_fail"] for m in r["methods"][:2]] == [1.0, 0.0]
+    eps = r["per_episode"]
+    assert len(eps) == 8  # 4 methods x 2 episodes
+    for e in eps:
+        for k in (*RATE_METRICS, *CONTINUOUS_METRICS, "time_to_goal"):
+            assert k in e
+        assert e["end"] == "timeout" and abs(e["duration"] - 0.6) < 1e-6 and e["success"] is False
+    for name in names:
+        agg = r["aggregate"][name]
+        assert agg["n"] == 2 and agg["progress"]["n"] == 2
+    report = (out / "report.md").read_text()
+    assert all(n in report for n in names)
+
+
+def test_episodes_are_paired_across_methods(evaluated):
+    _, out, _, _ = evaluated
+    eps = json.loads((out / "metrics.json").read_text())["routes"][0]["per_episode"]
+    starts = start_poses(load_route("park"), 2, 0, 0.3, 0.1)
+    for e in eps:
+        np.testing.assert_allclose(e["start_pose"], starts[e["episode"]], atol=1e-6)
+    assert not np.allclose(starts[0], starts[1])

@@ -1,0 +1,50 @@
+"""Goal images: the spacing rule on a hand-made path, the cache round trip, and the privileged
+reference-line follower driving the park route to its final goal (the traversal that records them)."""
+
+import numpy as np
+import pytest
+
+from feelwm_jax.eval.goals import GoalSet, load_or_record_goals, select_goal_frames
+from feelwm_jax.sim.routes import load_route
+
+
+def test_goal_frames_every_spacing_and_the_last():
+    xy = np.stack([np.linspace(0, 11, 111), np.zeros(111)], 1)  # 0.1 m per frame
+    np.testing.assert_array_equal(select_goal_frames(xy, 3.0), [30, 60, 90, 110])
+    # A spaced goal within half a spacing of the end is dropped: 10 m -> goals at 3, 6 and the end.
+    np.testing.assert_array_equal(select_goal_frames(xy[:101], 3.0), [30, 60, 100])
+    with pytest.raises(ValueError):
+        select_goal_frames(xy, 0.0)
+
+
+@pytest.fixture(scope="module")
+def park_goals(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("goals")
+    return cache, load_or_record_goals(cache, ["park"], spacing_m=3.0, speed=1.0, log=lambda m: None)["park"]
+
+
+def test_reference_follower_completes_the_park_route(park_goals):
+    _, g = park_goals
+    route = load_route("park")
+    assert np.linalg.norm(g.traversal_xy[-1] - np.asarray(route.goals[-1])) < 1.0
+    # It stays near the safe reference line all the way.
+    ref = np.asarray(route.reference)
+    seg = np.linspace(0, 1, 200)[:, None]
+    dense = np.concatenate([a + seg * (b - a) for a, b in zip(ref[:-1], ref[1:], strict=True)])
+    dev = np.min(np.linalg.norm(g.traversal_xy[:, None] - dense[None], axis=-1), axis=1)
+    assert dev.max() < 1.0
+    assert g.traversal_s < route.time_limit_s
+
+
+def test_goal_frames_are_spaced_views_along_the_route(park_goals):
+    cache, g = park_goals
+    n = len(g.xy)
+    assert n >= int(load_route("park").length // 3.0)
+    assert np.all(np.diff(g.arc_m) > 1.5) and np.allclose(np.diff(g.arc_m)[:-1], 3.0, atol=0.2)
+    assert g.rgb.shape == (n, 64, 64, 3) and g.rgb.dtype == np.uint8 and g.rgb.std() > 5
+    assert np.all((g.depth > 0) & (g.depth <= 30.0))
+    # Distinct views: consecutive goal frames differ.
+    assert all(np.abs(g.rgb[i].astype(int) - g.rgb[i + 1]).mean() > 2 for i in range(n - 1))
+    again = GoalSet.load(cache / "goals_park_3m.npz")
+    np.testing.assert_array_equal(again.rgb, g.rgb)
+    np.testing.assert_array_equal(again.xy, g.xy)
