@@ -21,7 +21,7 @@ class DemoConfig:
     out: str = "runs/demo"
     preset: str = "cpu"
     encoder: str = "patch_dct"
-    collect_episodes: int = 32
+    collect_episodes: int = 16
     collect_seconds: float = 20.0
     collect_worlds: int = 16
     train_steps: int = 100
