@@ -49,6 +49,16 @@ def test_overshoot_is_capped_and_offset_is_projected():
     assert m["success"] is False  # never within 1 m of the final goal
 
 
+def test_progress_only_counts_poses_near_the_route():
+    # Driving 2 m off the line counts; wandering 5 m off past the end does not reach the end.
+    wander = drive(25.0, y=5.0)
+    poses = np.concatenate([drive(8.0), wander])
+    assert episode_metrics(poses, flat_acc(len(poses)), ROUTE)["progress"] == pytest.approx(40.0)
+    far = drive(25.0, y=5.0)
+    assert episode_metrics(far, flat_acc(len(far)), ROUTE)["progress"] == 0.0
+    assert episode_metrics(far, flat_acc(len(far)), ROUTE, corridor_m=6.0)["progress"] == pytest.approx(100.0)
+
+
 def test_progress_on_a_bent_reference():
     # L-shaped reference 10 m + 10 m; stopping at the corner is 50 %, 5 m up the second leg 75 %
     route = SimpleNamespace(reference=((0, 0), (10, 0), (10, 10)), goals=((10, 10),), time_limit_s=100.0)

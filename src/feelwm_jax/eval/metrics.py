@@ -5,8 +5,10 @@ Per episode (:func:`episode_metrics`):
 * ``success`` -- the robot came within ``success_radius`` (strictly less, as the env's ``arrived``) of the
   route's final goal at some logged pose, no failure happened at or before that time, and that time is
   within the route's ``time_limit_s``.
-* ``progress`` -- % of the route's reference length: every logged (x, y) is projected on the reference
-  polyline (closest point), the furthest arc length reached is divided by the line's length; capped at 100.
+* ``progress`` -- % of the route's reference length: every logged (x, y) within ``corridor_m`` (3 m) of the
+  reference polyline is projected on it (closest point), the furthest arc length reached is divided by the
+  line's length; capped at 100. The corridor keeps a robot that wanders off the map's route from scoring
+  the arc length of a far-away closest point (e.g. the line's end).
 * ``roughness`` -- realized roughness: population std (ddof 0) of vertical acceleration ``acc_z`` (m/s^2)
   over the episode's 100 Hz samples.
 * ``yaw_vibration`` -- mean absolute heading rate (rad/s) from the logged poses: yaw is unwrapped, then
@@ -48,8 +50,9 @@ CONTINUOUS_METRICS = ("progress", "roughness", "yaw_vibration", "duration")
 # ------------------------------------------------------------------------------------------- per episode
 
 
-def _polyline_arclength(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Arc length of the closest point on polyline ``ref`` [K, 2] for each point of ``pts`` [T, 2]."""
+def _polyline_arclength(ref: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length of the closest point on polyline ``ref`` [K, 2] for each point of ``pts`` [T, 2], and the
+    distance to it."""
     a, b = ref[:-1], ref[1:]
     d = b - a
     seg_len = np.hypot(d[:, 0], d[:, 1])
@@ -60,7 +63,7 @@ def _polyline_arclength(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
     dist = np.linalg.norm(proj - pts[:, None, :], axis=-1)
     i = np.argmin(dist, axis=1)
     rows = np.arange(len(pts))
-    return cum[i] + t[rows, i] * seg_len[i]
+    return cum[i] + t[rows, i] * seg_len[i], dist[rows, i]
 
 
 def _failure_times(failures) -> dict[str, float | None]:
@@ -86,7 +89,7 @@ def _get(route, key):
 
 
 def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success_radius: float = 1.0,
-                    t0: float = 0.0) -> dict:
+                    t0: float = 0.0, corridor_m: float = 3.0) -> dict:
     """Metrics of one episode.
 
     poses: [T, 6+] (x, y, z, roll, pitch, yaw, ...) or [T, 3] (x, y, yaw) at the control rate ``dt``.
@@ -108,8 +111,9 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
 
     # progress
     length = float(np.hypot(*np.diff(ref, axis=0).T).sum())
-    s = _polyline_arclength(ref, xy)
-    progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 else 0.0
+    s, off = _polyline_arclength(ref, xy)
+    s = s[off <= corridor_m]
+    progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 and s.size else 0.0
 
     # failures and success
     ftimes = _failure_times(failures)
