@@ -234,10 +234,14 @@ def test_camera_sees_the_painted_ditch_where_the_terrain_has_it(batch_env):
 
 def test_control_helpers_roundtrip():
     cfg = ctl.ControlConfig()
-    for v, om in [(0.8, 0.3), (-0.4, 0.2), (0.5, -0.6)]:
+    for v, om in [(0.8, 0.3), (-0.4, 0.2), (0.5, -0.6), (0.0, 0.7)]:
         a = ctl.twist_to_pose_change(jnp.asarray(v), jnp.asarray(om), jnp.asarray(0.1))
         v2, om2 = ctl.pose_change_to_twist(a, cfg)
-        assert abs(float(v2) - v) < 2e-3 and abs(float(om2) - om) < 2e-3
+        assert abs(float(v2) - v) < 1e-5 and abs(float(om2) - om) < 1e-5
+    # The heading change is executed whatever the lateral part (a planner samples them independently).
+    for dy in (-0.01, 0.0, 0.01):
+        v2, om2 = ctl.pose_change_to_twist(jnp.array([0.05, dy, 0.06, 0.1]), cfg)
+        assert abs(float(om2) - 0.6) < 1e-5 and abs(float(v2) - 0.5) < 1e-3
     q = ctl.quat_from_rpy(0.1, -0.2, 2.5)
     np.testing.assert_allclose(np.asarray(ctl.rpy_from_quat(q)), [0.1, -0.2, 2.5], atol=1e-5)
     pts = jnp.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [4.0, 3.0]])

@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from feelwm_jax.eval import say
+
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -35,7 +37,7 @@ class DemoConfig:
     seed: int = 0
 
 
-def run_demo(cfg: DemoConfig, log=print) -> dict:
+def run_demo(cfg: DemoConfig, log=say) -> dict:
     from feelwm_jax import encoders
     from feelwm_jax.config import get_preset
     from feelwm_jax.data.collect import collect

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
@@ -93,7 +94,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
               planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
               start_lateral_m: float = 0.3, start_yaw_rad: float = 0.1, chunk_steps: int = 20,
               video_episode: int | None = 0, env_cfg: EnvConfig | None = None, time_limit_s: float | None = None,
-              log=print) -> RouteResult:
+              log=say) -> RouteResult:
     """``episodes`` paired episodes of every method (``params``: one entry per method, None for the
     reference controllers) on one route; returns traces, per-episode metrics and their aggregates.
     ``route``: a name or a Route (e.g. a ``routes.section``). ``time_limit_s`` overrides the route's time
@@ -131,6 +132,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     max_steps = int(np.ceil(route.time_limit_s / dt)) + 1
     logs: list[dict] = []
     end_step = np.full(b, -1)
+    ends = {"arrived": 0, "failure": 0, "timeout": 0}
     compile_s, t0, steps = None, time.perf_counter(), 0
     log(f"[eval {route_name}] {len(methods)} methods x {episodes} episodes = {b} worlds, "
         f"{planner_cfg.num_candidates} candidates x {planner_cfg.iterations} iterations, replan every "
@@ -144,10 +146,13 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
         done = out["done"] & (out["episode"] == 0)
         for w in np.flatnonzero(end_step < 0):
             if done[:, w].any():
-                end_step[w] = steps + int(np.argmax(done[:, w]))
+                i = int(np.argmax(done[:, w]))
+                end_step[w] = steps + i
+                ends[_end_of(out, i, w)[0]] += 1
         logs.append(out)
         steps += chunk_steps
-        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {int((end_step >= 0).sum())}/{b}  "
+        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {int((end_step >= 0).sum())}/{b} "
+            f"({ends['arrived']} at the goal, {ends['failure']} failed)  "
             f"({time.perf_counter() - t0:.0f} s wall, {time.perf_counter() - tc:.1f} s this chunk)")
     cat = {k: np.concatenate([o[k] for o in logs]) for k in logs[0]}
     traces = []

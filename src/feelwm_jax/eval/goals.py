@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax.encoders import preprocess
+from feelwm_jax.eval import say
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
 
 
@@ -74,7 +75,7 @@ def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
 
 
 def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: EnvConfig | None = None,
-                 chunk_steps: int = 50, log=print) -> dict[str, GoalSet]:
+                 chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
     """Drive every route's reference line once (one world per route) and keep its goal frames."""
     from feelwm_jax.sim.explore import make_drive_chunk, reference_action
     from feelwm_jax.sim.routes import as_route
@@ -138,7 +139,7 @@ def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: En
 
 
 def load_or_record_goals(cache_dir, routes, spacing_m: float = 3.0, speed: float = 0.6,
-                         env_cfg: EnvConfig | None = None, log=print) -> dict[str, GoalSet]:
+                         env_cfg: EnvConfig | None = None, log=say) -> dict[str, GoalSet]:
     """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones.
     ``routes``: names or Route objects (e.g. ``routes.section``s); the result is keyed by route name."""
     from feelwm_jax.sim.routes import as_route

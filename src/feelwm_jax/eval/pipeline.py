@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
 from feelwm_jax.eval.models import LoadedModel, load_model
 
@@ -28,7 +29,7 @@ CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to go
 
 
 def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
-                   variants=VARIANT_ORDER, log=print) -> dict[str, Path]:
+                   variants=VARIANT_ORDER, log=say) -> dict[str, Path]:
     """Train each variant on ``dataset`` into ``runs_dir/<variant>`` (``feelwm train``), reusing a run that
     already finished with the same step count and resuming one that was interrupted."""
     from feelwm_jax import checkpoint
@@ -91,7 +92,7 @@ def shared_encoder(models: dict[str, LoadedModel]):
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
                     goal_spacing_m: float = 3.0, goals_dir=None, title: str = "Closed-loop navigation",
-                    notes=(), time_limit_s: float | None = None, log=print):
+                    notes=(), time_limit_s: float | None = None, log=say):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults."""
     from feelwm_jax.eval.episodes import run_route
     from feelwm_jax.eval.goals import load_or_record_goals

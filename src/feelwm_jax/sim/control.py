@@ -27,7 +27,6 @@ class ControlConfig:
     yaw_ki: float = 6.0
     yaw_integral_max: float = 1.0  # rad: anti-windup bound on the integral of the yaw-rate error
     wheel_speed_max: float = 8.0  # rad/s, the actuators' ctrlrange
-    turn_in_place_dist: float = 0.03  # m: below this the pose change is a pure rotation
     action_max_xy: float = 5.0  # m: |dx|, |dy| beyond this count as out of range and are clipped
     action_dt_range: tuple[float, float] = (0.05, 5.0)
 
@@ -45,17 +44,16 @@ def sanitize_action(action, cfg: ControlConfig):
 
 
 def pose_change_to_twist(action, cfg: ControlConfig):
-    """Pure pursuit toward the relative pose (dx, dy) to be reached in dt; a pure rotation when the
-    translation is negligible. Returns (v, omega) with limits applied."""
-    dx, dy, dpsi, dt = action[0], action[1], action[2], action[3]
-    d2 = dx * dx + dy * dy
-    d = jnp.sqrt(d2 + 1e-12)
-    curvature = 2.0 * dy / jnp.maximum(d2, 1e-9)
-    v = jnp.sign(dx + 1e-9) * d / dt
-    omega = v * curvature
-    rotate = d < cfg.turn_in_place_dist
-    v = jnp.where(rotate, 0.0, v)
-    omega = jnp.where(rotate, dpsi / dt, omega)
+    """The twist (v, omega) of the arc that turns by the action's dpsi and advances by its dx in dt: the
+    exact inverse of ``twist_to_pose_change``. The lateral dy is not commanded (a skid steer cannot
+    slide; on an arc it follows from dx and dpsi), so a planner's candidate turns by the heading change
+    the world model was asked about, whatever its dy. Returns (v, omega) with limits applied."""
+    dx, dpsi, dt = action[0], action[2], action[3]
+    half = 0.5 * dpsi
+    # dx = v dt sinc(dpsi / 2) cos(dpsi / 2); |dpsi| <= pi after sanitize_action, so the factor is >= 0.
+    along = jnp.maximum(jnp.sinc(half / jnp.pi) * jnp.cos(half), 0.05)
+    v = dx / (dt * along)
+    omega = dpsi / dt
     # Speed limit: scale both so the arc (curvature) is kept.
     scale = jnp.minimum(1.0, cfg.v_max / jnp.maximum(jnp.abs(v), 1e-9))
     v, omega = v * scale, omega * scale
