@@ -1,4 +1,4 @@
-"""``feelwm eval closed-loop`` and ``feelwm bench closed-loop``."""
+"""``feelwm eval closed-loop``, and the protocol flags it shares with ``experiments/closed_loop.py``."""
 
 from __future__ import annotations
 

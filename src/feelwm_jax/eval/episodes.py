@@ -184,6 +184,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
             "goals": {"count": g, "spacing_m": goals.spacing_m,
                       "rule": f"next goal when the privileged position is within {loop_cfg.goal_radius:g} m "
                               "of the current goal's recorded position (one per control step)"}}
-    mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if m.kind == "model" else None,
+    scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads  # noqa: E731 - has a risk term
+    mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if scored(m) else None,
               "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]
     return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info, route)
