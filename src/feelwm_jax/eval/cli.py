@@ -10,20 +10,16 @@ from pathlib import Path
 def cmd_eval_closed_loop(args) -> int:
     from feelwm_jax.eval.closed_loop import LoopConfig, Method
     from feelwm_jax.eval.models import load_model
-    from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for
+    from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
 
     if args.episodes < 1:
         print("error: --episodes must be >= 1", file=sys.stderr)
         return 2
     try:
         models = [load_model(c, args.dataset) for c in args.ckpt]
+        encoder, stats = shared_encoder(models)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    specs = {m.encoder.spec.to_dict().__repr__() for m in models}
-    if len(specs) > 1:
-        print("error: the checkpoints were trained with different encoders; evaluate them separately",
-              file=sys.stderr)
         return 2
     methods, params = [], []
     for c, m in zip(args.ckpt, models, strict=True):
@@ -41,7 +37,7 @@ def cmd_eval_closed_loop(args) -> int:
     pcfg = planner_for(models[0].model_cfg, args.candidates, args.iterations)
     notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models)}",
              f"encoder: {models[0].encoder.spec.name}; dataset {models[0].dataset}"]
-    results = evaluate_routes(methods, tuple(params), models[0].encoder, models[0].proprio_stats,
+    results = evaluate_routes(methods, tuple(params), encoder, stats,
                               routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                               goals_dir=args.goals_dir, notes=notes,

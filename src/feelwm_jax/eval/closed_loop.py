@@ -32,9 +32,8 @@ from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.sampler import pose_change
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
-from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
-from feelwm_jax.sim.explore import reference_action
+from feelwm_jax.sim.explore import pursue_polyline, reference_action
 
 METHOD_KINDS = ("model", "reference", "straight")
 
@@ -193,12 +192,9 @@ class ClosedLoop:
         ref = jax.vmap(lambda s: reference_action(env, None, s, cfg.baseline_speed, cfg.lookahead)[0])(state)
 
         def straight(s):
-            pose, route = s.obs["pose"], s.info["route"]
-            pts, n = env.goal_points[route], env.goal_counts[route]
-            along, _, _ = ctl.project_on_polyline(pts, n, pose[:2])
-            target, _ = ctl.point_at_arclength(pts, n, along + cfg.lookahead)
-            v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(cfg.baseline_speed), env.cfg.control)
-            return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
+            route = s.info["route"]
+            return pursue_polyline(env, env.goal_points[route], env.goal_counts[route], s, cfg.baseline_speed,
+                                   cfg.lookahead)
 
         return ref, jax.vmap(straight)(state)
 

@@ -79,14 +79,15 @@ def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
     return methods, tuple(params)
 
 
-def shared_encoder(models: dict[str, LoadedModel]):
-    """The one encoder every model was trained with (they share the camera tokens of the loop)."""
+def shared_encoder(models):
+    """The one encoder every model (a dict or a list of LoadedModel) was trained with -- they share the
+    loop's camera tokens -- and the first model's proprio stats."""
+    models = list(models.values()) if isinstance(models, dict) else list(models)
     descs = {json.dumps({k: v for k, v in m.encoder_desc.items() if k != "weights"}, sort_keys=True)
-             for m in models.values()}
+             for m in models}
     if len(descs) > 1:
         raise ValueError("the models were trained with different encoders; evaluate them separately")
-    first = next(iter(models.values()))
-    return first.encoder, first.proprio_stats
+    return models[0].encoder, models[0].proprio_stats
 
 
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,

@@ -117,13 +117,18 @@ def init_policy_batch(key, num_worlds: int) -> dict:
     return jax.vmap(init_policy)(jax.random.split(key, num_worlds))
 
 
-def reference_action(env: RoughTerrainEnv, pstate, state: State, speed: float = 0.6, lookahead: float = 1.2):
-    """The privileged reference-line follower: pure pursuit of the point ``lookahead`` metres further along
-    the route's safe reference line, at a constant speed (no noise). ``pstate`` is passed through."""
+def pursue_polyline(env: RoughTerrainEnv, points, n, state: State, speed: float, lookahead: float):
+    """Pure pursuit of the point ``lookahead`` metres past the closest point of a (padded) polyline, at a
+    constant speed: one world's action (dx, dy, dpsi, dt)."""
     pose = state.obs["pose"]
-    route = state.info["route"]
-    ref, nref = env.ref_points[route], env.ref_counts[route]
-    s, _, _ = ctl.project_on_polyline(ref, nref, pose[:2])
-    target, _ = ctl.point_at_arclength(ref, nref, s + lookahead)
+    s, _, _ = ctl.project_on_polyline(points, n, pose[:2])
+    target, _ = ctl.point_at_arclength(points, n, s + lookahead)
     v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(speed), env.cfg.control)
-    return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt)), pstate
+    return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
+
+
+def reference_action(env: RoughTerrainEnv, pstate, state: State, speed: float = 0.6, lookahead: float = 1.2):
+    """The privileged reference-line follower: pure pursuit along the route's safe reference line (no
+    noise). ``pstate`` is passed through."""
+    route = state.info["route"]
+    return pursue_polyline(env, env.ref_points[route], env.ref_counts[route], state, speed, lookahead), pstate
