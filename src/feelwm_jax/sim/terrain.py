@@ -20,6 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from feelwm_jax.paths import envs_dir
+from feelwm_jax.sim import scenery as scenery_mod
+
 # What each hazard type needs, checked at load time so that a malformed spec names its field.
 _HAZARD_FIELDS: dict[str, tuple[str, ...]] = {
     "noise": ("x", "amplitude", "wavelength"),
@@ -61,6 +64,8 @@ class Terrain:
     texture: np.ndarray  # [ty, tx, 3] uint8, row 0 at minimum y
     obstacles: tuple[Obstacle, ...]
     regions: dict[str, tuple[float, float]]  # region name -> (x_min, x_max)
+    scenery: tuple[scenery_mod.VisualGeom, ...] = ()  # render-only geoms (no contact)
+    sky: np.ndarray | None = None  # [6 W, W, 3] uint8 skybox cube map, or None (black sky)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -98,13 +103,6 @@ def bilinear(grid, origin, resolution, x, y, xp=np):
 
 
 # ----------------------------------------------------------------------------------------------- spec
-
-
-def envs_dir() -> Path:
-    """The ``envs/`` data folder (robots, worlds, routes): $FEELWM_ENVS, else the repository's."""
-    import os
-
-    return Path(os.environ.get("FEELWM_ENVS", Path(__file__).resolve().parents[3] / "envs"))
 
 
 def list_specs(kind: str) -> list[str]:
@@ -176,6 +174,34 @@ def validate_world_spec(spec: dict, path: Path) -> None:
                     raise SpecError(f"{path}: {where}.{key} must be a list of 2 numbers, got {v!r}")
             elif not isinstance(v, (int, float)) or isinstance(v, bool):
                 raise SpecError(f"{path}: {where}.{key} must be a number or [x, y], got {v!r}")
+    if "scenery" in spec:
+        _validate_scenery(spec["scenery"], path)
+
+
+def _validate_scenery(scen, path: Path) -> None:
+    if not isinstance(scen, dict):
+        raise SpecError(f"{path}: scenery must be an object")
+    unknown = sorted(set(scen) - set(scenery_mod.SCHEMA))
+    if unknown:
+        raise SpecError(f"{path}: scenery has unknown elements {unknown}; valid: {', '.join(scenery_mod.SCHEMA)}")
+    for name, fields in scenery_mod.SCHEMA.items():
+        if name not in scen:
+            continue
+        items = scen[name]
+        if name in scenery_mod.LIST_ELEMENTS:
+            if not isinstance(items, list):
+                raise SpecError(f"{path}: scenery.{name} must be a list of objects")
+        else:
+            items = [items]
+        for i, item in enumerate(items):
+            where = f"scenery.{name}" + (f"[{i}]" if name in scenery_mod.LIST_ELEMENTS else "")
+            if not isinstance(item, dict):
+                raise SpecError(f"{path}: {where} must be an object")
+            for key, length in fields.items():
+                _need(item, key, path, where, length=length)
+            if name == "buildings" and item.get("kind") not in scenery_mod.BUILDINGS:
+                raise SpecError(f"{path}: {where}.kind must be one of {', '.join(scenery_mod.BUILDINGS)}, "
+                                f"got {item.get('kind')!r}")
 
 
 # ------------------------------------------------------------------------------------------ generation
@@ -304,19 +330,36 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
         rad = g.size[0] + 0.3
         if g.kind == "sphere":
             hazard |= np.hypot(xx - g.pos[0], yy - g.pos[1]) < rad
-    texture = _paint_texture(h, rough, slope, ditch, geoms, res, float(spec["texture_resolution"]), rng)
+    # Scenery draws from its own stream: adding or changing it leaves heights and obstacles bit-identical.
+    scen = spec.get("scenery", {})
+    ground_rng, geom_rng, sky_rng = np.random.default_rng([seed, 1]).spawn(3)
+    tex_res = float(spec["texture_resolution"])
+    ref_lines = _route_lines(spec["name"], reference_only=True)
+    ty, tx = (int(round((n - 1) * res / tex_res)) + 1 for n in h.shape)
+    base = scenery_mod.ground_base(scen.get("ground"), (ty, tx), tex_res, ref_lines, ground_rng)
+    texture = _paint_texture(h, rough, slope, ditch, base, tex_res, rng)
+    extent = (0.0, (nx - 1) * res, 0.0, (ny - 1) * res)
+    trunks = [g for g in geoms if g.kind == "capsule" and g.euler == (0, 0, 0)]
+    visual = scenery_mod.generate_geoms(scen, geom_rng, ground, extent, _route_lines(spec["name"]), trunks)
+    sky = scenery_mod.sky_cubemap(scen["sky"], sky_rng, int(scen["sky"]["face"])) if "sky" in scen else None
     regions = {r["name"]: (float(r["x"][0]), float(r["x"][1])) for r in spec["regions"]}
     return Terrain(spec["name"], origin, res, h, rough.astype(np.float32), slope.astype(np.float32), hazard,
-                   texture, tuple(geoms), regions)
+                   texture, tuple(geoms), regions, tuple(visual), sky)
+
+
+def _route_lines(world: str, reference_only: bool = False) -> list[np.ndarray]:
+    from feelwm_jax.sim.routes import all_route_lines, routes_in_world
+
+    if reference_only:
+        return [np.asarray(r.reference) for r in routes_in_world(world)]
+    return all_route_lines(world)
 
 
 def _place_trees(rng, hz, spec, ground) -> list[Obstacle]:
     """Trees (vertical capsules) scattered in an x range, kept clear of the routes' lines."""
-    from feelwm_jax.sim.routes import all_route_lines
-
     x0, x1 = hz["x"]
     sy = float(spec["size"][1])
-    lines = all_route_lines(spec["name"])
+    lines = _route_lines(spec["name"])
     trees, tries = [], 0
     while len(trees) < int(hz["count"]) and tries < 5000:
         tries += 1
@@ -352,23 +395,21 @@ def _local_roughness(h, res) -> np.ndarray:
     return np.sqrt(np.maximum(dev2, 0))
 
 
-def _paint_texture(h, rough, slope, ditch, geoms, res, tex_res, rng) -> np.ndarray:
-    """Colour that correlates with what the wheels will feel: grass on smooth ground, brown-grey gravel
-    where it is rough, bare dirt on steep slopes, dark mud in ditches, hill-shaded so relief reads."""
-    ny, nx = h.shape
-    scale = res / tex_res
-    ty, tx = int(round((ny - 1) * scale)) + 1, int(round((nx - 1) * scale)) + 1
+def _paint_texture(h, rough, slope, ditch, base, tex_res, rng) -> np.ndarray:
+    """Colour that correlates with what the wheels will feel, over the scenery's ground colour ``base``
+    [ty, tx, 3] (grass shades, dirt patches, trails): brown-grey gravel where it is rough, bare dirt on
+    steep slopes, dark mud in ditches, hill-shaded so relief reads."""
+    ty, tx = base.shape[:2]
     up = lambda a: cv2.resize(a.astype(np.float32), (tx, ty), interpolation=cv2.INTER_LINEAR)  # noqa: E731
     hh, rr, ss = up(h), up(rough), up(slope)
     dd = up(ditch.astype(np.float32))
-    grass = np.array([0.30, 0.46, 0.18])
     gravel = np.array([0.55, 0.50, 0.42])
     dirt = np.array([0.52, 0.38, 0.22])
     mud = np.array([0.22, 0.16, 0.10])
     speck = rng.standard_normal((ty, tx, 1)).astype(np.float32) * 0.035
     w_rough = np.clip(rr / 0.05, 0, 1)[..., None]
     w_slope = np.clip((ss - 12.0) / 18.0, 0, 1)[..., None]
-    col = grass * (1 - w_rough) + gravel * w_rough
+    col = base * (1 - w_rough) + gravel * w_rough
     col = col * (1 - w_slope) + dirt * w_slope
     col = col * (1 - dd[..., None]) + mud * dd[..., None]
     gy, gx = np.gradient(hh.astype(np.float64), tex_res)

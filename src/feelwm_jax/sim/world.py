@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from feelwm_jax.sim import routes as routes_mod
+from feelwm_jax.sim import scenery as scenery_mod
 from feelwm_jax.sim import terrain as terrain_mod
 
 ROBOTS = ("husky",)
@@ -51,6 +52,32 @@ def _obstacle_xml(i: int, g: terrain_mod.Obstacle) -> str:
             f'contype="1" conaffinity="3" friction="0.9 0.02 0.001"/>')
 
 
+def _fmt(v) -> str:
+    return " ".join(f"{a:.4g}" for a in v)
+
+
+def _visual_xml(i: int, g: scenery_mod.VisualGeom) -> str:
+    mat = f' material="{g.material}"' if g.material else ""
+    # contype/conaffinity 0: no collision pairs at all, so physics and contact counts are unchanged.
+    return (f'<geom name="scenery_{i}" type="{g.kind}" size="{_fmt(g.size)}" pos="{_fmt(g.pos)}" '
+            f'euler="{_fmt(g.euler)}" rgba="{_fmt(g.rgba)}"{mat} contype="0" conaffinity="0" '
+            f'group="{scenery_mod.GROUP}" mass="0"/>')
+
+
+def _assets_xml(terrain: terrain_mod.Terrain) -> str:
+    """Skybox (its pixels are written after compiling) and the scenery's speckle materials."""
+    out = []
+    if terrain.sky is not None:
+        w = terrain.sky.shape[1]
+        out.append(f'<texture name="sky" type="skybox" builtin="flat" rgb1="0.5 0.6 0.8" width="{w}" height="{w}"/>')
+    if terrain.scenery:
+        for name, t in scenery_mod.MATERIALS.items():
+            out.append(f'<texture name="{name}" type="2d" builtin="flat" rgb1="{_fmt(t["rgb1"])}" mark="random" '
+                       f'random="{t["random"]}" markrgb="{_fmt(t["markrgb"])}" width="32" height="32"/>')
+            out.append(f'<material name="{name}" texture="{name}" texrepeat="2 2" specular="0" shininess="0"/>')
+    return "\n    ".join(out)
+
+
 def world_xml(terrain: terrain_mod.Terrain, robot: str) -> str:
     ny, nx = terrain.shape
     x0, x1, y0, y1 = terrain.extent
@@ -58,6 +85,7 @@ def world_xml(terrain: terrain_mod.Terrain, robot: str) -> str:
     zrange = max(zmax - zmin, 1e-3)
     ty, tx = terrain.texture.shape[:2]
     obstacles = "\n    ".join(_obstacle_xml(i, g) for i, g in enumerate(terrain.obstacles))
+    visual = "\n    ".join(_visual_xml(i, g) for i, g in enumerate(terrain.scenery))
     return f"""<mujoco model="{terrain.name}_{robot}">
   <compiler angle="degree"/>
   <!-- implicitfast: the wheel velocity servos are stiff for an explicit step at 100 Hz. -->
@@ -71,6 +99,7 @@ def world_xml(terrain: terrain_mod.Terrain, robot: str) -> str:
     <hfield name="terrain" nrow="{ny}" ncol="{nx}" size="{(x1 - x0) / 2:.4f} {(y1 - y0) / 2:.4f} {zrange:.4f} 1.0"/>
     <texture name="terrain" type="2d" width="{tx}" height="{ty}" builtin="flat" rgb1="0.3 0.45 0.2"/>
     <material name="terrain" texture="terrain" texrepeat="1 1" specular="0" shininess="0"/>
+    {_assets_xml(terrain)}
   </asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 20" dir="0.35 0.45 -0.82" diffuse="0.55 0.55 0.52"
@@ -79,6 +108,7 @@ def world_xml(terrain: terrain_mod.Terrain, robot: str) -> str:
           pos="{(x0 + x1) / 2:.4f} {(y0 + y1) / 2:.4f} {zmin:.4f}"
           contype="1" conaffinity="5" friction="1.2 0.02 0.001"/>
     {obstacles}
+    {visual}
   </worldbody>
 </mujoco>
 """
@@ -95,6 +125,12 @@ def build_world(world: str = "offroad", seed: int = 0, robot: str = "husky") -> 
         raise ValueError(f"unknown robot {robot!r}; valid: {', '.join(ROBOTS)}")
     spec, _ = terrain_mod.load_world_spec(world)
     terrain = terrain_mod.generate(spec, seed)
+    routes = {r.name: r for r in routes_mod.routes_in_world(spec["name"])}
+    return compile_world(terrain, routes, robot, seed)
+
+
+def compile_world(terrain: terrain_mod.Terrain, routes: dict, robot: str = "husky", seed: int = 0) -> World:
+    """Compile a generated terrain (heights, texture, obstacles, scenery, sky) with a robot."""
     robot_xml = (terrain_mod.envs_dir() / "robots" / f"{robot}.xml").read_bytes()
     xml = world_xml(terrain, robot)
     model = mujoco.MjModel.from_xml_string(xml, assets={"robot.xml": robot_xml})
@@ -105,6 +141,9 @@ def build_world(world: str = "offroad", seed: int = 0, robot: str = "husky") -> 
     # MuJoCo's 2-D texture row 0 maps to the hfield's maximum y (checked by rendering top-down in tests).
     texture = np.ascontiguousarray(terrain.texture[::-1])
     model.tex_data[adr:adr + texture.size] = texture.ravel()
+    if terrain.sky is not None:
+        sky_adr = int(model.tex_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "sky")])
+        model.tex_data[sky_adr:sky_adr + terrain.sky.size] = terrain.sky.ravel()
     ids = {
         "base_body": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base"),
         "chassis_geom": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "chassis"),
@@ -115,7 +154,6 @@ def build_world(world: str = "offroad", seed: int = 0, robot: str = "husky") -> 
     for w in ("fl", "fr", "rl", "rr"):
         ids[f"wheel_{w}_vel"] = _sensor_adr(model, f"wheel_{w}_vel")
         ids[f"wheel_{w}_trq"] = _sensor_adr(model, f"wheel_{w}_trq")
-    routes = {r.name: r for r in routes_mod.routes_in_world(spec["name"])}
-    out = World(model, terrain, routes, robot, seed, ids)
+    out = World(model, terrain, dict(routes), robot, seed, ids)
     object.__setattr__(out, "_xml", xml)
     return out
