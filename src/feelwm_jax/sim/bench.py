@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax.benchmarking import machine, progress, time_compiled
+from feelwm_jax.benchmarking import machine, progress
 
 
 def _peak_rss_gb() -> float:
@@ -92,12 +92,7 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
            "raw_mjx_steps_per_s": round(raw_per_s, 1), "overhead_vs_raw_mjx": round(raw_per_s / steps_per_s, 3),
            "control_steps_per_s": round(steps_per_s / env.cfg.substeps, 1)}
     if impl == "warp":
-        progress(f"[bench sim] {w} worlds: render {env.cfg.camera_size[0]}x{env.cfg.camera_size[1]}")
-        rc = env.render_context(w)
-        ren_t = time_compiled(jax.jit(lambda d: env.render_batch(d, rc)), (state.data,), iters=render_reps)
-        row["render_compile_s"] = round(ren_t["compile_s"], 2)
-        row["render_frames_per_s"] = round(w / ren_t["step_s_median"], 1)
-        row["camera"] = list(env.cfg.camera_size)
+        row.update(_bench_render(env, env_fn(state, actions)[0].data, w, render_reps))
     if with_c:
         progress(f"[bench sim] {w} worlds: C MuJoCo rollout, 2 threads")
         row["c_mujoco_steps_per_s"] = round(_c_mujoco_rate(env.mj_model, np.asarray(state.data.qpos), w, n_phys), 1)
@@ -106,9 +101,43 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
     return row
 
 
-def bench_sim(worlds=(1, 64, 256, 512), control_steps: int = 10, reps: int = 3, render_reps: int = 3,
+def _bench_render(env, data, w: int, reps: int) -> dict:
+    """Batched RGB-D frames/s of the world as the camera sees it (placed states: after the timed steps; a
+    reset state's geoms still sit at the model's origin), and the same frames of the bare world (no
+    scenery geoms, no skybox: the ground and obstacles alone) in the same process, timed alternately;
+    best of ``reps`` calls each, since a rendering call has no warm state to wait for."""
+    from mujoco import mjx
+
+    h, wd = env.cfg.camera_size
+    progress(f"[bench sim] {w} worlds: render {h}x{wd}, with the scenery and without it")
+    rc = env.render_context(w)
+    bare_rc = mjx.create_render_context(mjm=env.mj_model, nworld=w, cam_res=(wd, h), use_textures=True,
+                                        use_shadows=False, render_rgb=[True], render_depth=[True],
+                                        enabled_geom_groups=[0, 1], render_skybox=False)
+    fns = {}
+    for name, ctx in (("scene", rc), ("bare", bare_rc)):
+        t0 = time.perf_counter()
+        fns[name] = jax.jit(lambda d, ctx=ctx: env.render_batch(d, ctx)).lower(data).compile()
+        fns[name + "_compile_s"] = time.perf_counter() - t0
+        jax.block_until_ready(fns[name](data))
+    times = {"scene": [], "bare": []}
+    for _ in range(reps):
+        for name in times:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fns[name](data))
+            times[name].append(time.perf_counter() - t0)
+    fps = {k: w / min(v) for k, v in times.items()}
+    return {"render_compile_s": round(fns["scene_compile_s"], 2), "render_frames_per_s": round(fps["scene"], 1),
+            "render_bare_world_frames_per_s": round(fps["bare"], 1),
+            "render_vs_bare_world": round(fps["scene"] / fps["bare"], 3),
+            "scenery_geoms": len(env.world.terrain.scenery), "camera": [h, wd]}
+
+
+def bench_sim(worlds=(1, 64, 256, 512), control_steps: int = 10, reps: int = 3, render_reps: int = 7,
               impl: str = "warp", with_c: bool = True) -> dict:
     rows = [_bench_worlds(w, control_steps, reps, render_reps, impl, with_c) for w in worlds]
     return {"benchmark": "sim", "impl": impl, "machine": machine(), "model": "offroad husky (envs/worlds/offroad.json)",
             "timestep_s": 0.01, "rows": rows,
-            "notes": "steps = physics steps x worlds; env step = control + 10 physics substeps + sensors + monitors"}
+            "notes": "steps = physics steps x worlds; env step = control + 10 physics substeps + sensors + monitors; "
+                     "render: frames of the states after the timed steps (the robots placed on the map), best of "
+                     "render_reps calls, with and without the scenery (geom group 2 and the skybox)"}

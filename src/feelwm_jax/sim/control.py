@@ -83,6 +83,18 @@ def twist_to_pose_change(v, omega, dt):
     return jnp.stack([chord * jnp.cos(half), chord * jnp.sin(half), dpsi, jnp.broadcast_to(dt, dpsi.shape)])
 
 
+def compose_pose_changes(pose, changes):
+    """The end pose (x, y, yaw) [..., 3] after body-frame pose changes [..., H, >=3] (dx, dy, dpsi, ...)
+    from ``pose`` [..., 3]: each change is taken in the frame reached by the ones before it (the inverse
+    of ``data.sampler.pose_change`` along a sequence)."""
+    dx, dy, dpsi = changes[..., 0], changes[..., 1], changes[..., 2]
+    yaw = pose[..., 2:3] + jnp.cumsum(dpsi, axis=-1) - dpsi  # heading at the start of each change
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    x = pose[..., 0] + jnp.sum(c * dx - s * dy, axis=-1)
+    y = pose[..., 1] + jnp.sum(s * dx + c * dy, axis=-1)
+    return jnp.stack([x, y, pose[..., 2] + jnp.sum(dpsi, axis=-1)], -1)
+
+
 def world_to_body(dxy_world, yaw):
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     return jnp.stack([c * dxy_world[0] + s * dxy_world[1], -s * dxy_world[0] + c * dxy_world[1]])

@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from feelwm_jax.sim import control as ctl
@@ -55,6 +56,11 @@ class EnvConfig:
     control: ctl.ControlConfig = field(default_factory=ctl.ControlConfig)
     camera_size: tuple[int, int] = (64, 64)  # (height, width)
     camera_zfar: float = 30.0  # m: depth beyond this reads as this
+    # "gimbal": the front camera's roll and pitch are stabilised (a 2-axis gimbal; yaw and position follow
+    # the body), "fixed": rigid on the chassis. On the forest's and hill's micro-relief a rigid camera's
+    # horizon jumps by several pixels from one metre to the next, which swamps the goal signal of the
+    # cheap patch encoders (benchmarks/README.md, goal signal).
+    camera_mount: str = "gimbal"
 
     @property
     def substeps(self) -> int:
@@ -72,6 +78,8 @@ class EnvConfig:
             raise ValueError(f"impl must be 'warp' or 'jax', got {self.impl!r}")
         if self.start_mode not in ("along", "route_start"):
             raise ValueError(f"start_mode must be 'along' or 'route_start', got {self.start_mode!r}")
+        if self.camera_mount not in ("gimbal", "fixed"):
+            raise ValueError(f"camera_mount must be 'gimbal' or 'fixed', got {self.camera_mount!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -123,13 +131,25 @@ class RoughTerrainEnv:
         self._ids = self.world.ids
         self._wheel_offsets = jnp.array([[0.256, 0.2775], [0.256, -0.2775], [-0.256, 0.2775], [-0.256, -0.2775]])
         self._render_ctx: dict[int, Any] = {}
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        self._light_xpos = jnp.asarray(d.light_xpos, jnp.float32)
+        self._light_xdir = jnp.asarray(d.light_xdir, jnp.float32)
+        # Cameras are fixed to their bodies: body pose x the camera's local pose (cam_pos, cam_mat0).
+        self._cam_body = jnp.asarray(m.cam_bodyid)
+        self._cam_pos = jnp.asarray(m.cam_pos, jnp.float32)
+        self._cam_mat = jnp.asarray(m.cam_mat0.reshape(-1, 3, 3), jnp.float32)
 
     # ------------------------------------------------------------------------------------------- helpers
+
+    def template_data(self):
+        """The per-world mjx Data every reset starts from (Warp buffers sized for this batch)."""
+        return self._template
 
     def ground_height(self, x, y):
         return bilinear(self._heights, self._origin, self._res, x, y, xp=jnp)
 
-    def _resting_qpos(self, x, y, yaw):
+    def resting_qpos(self, x, y, yaw):
         """qpos placing the robot on the terrain at (x, y, yaw): tilted to the wheels' contact heights and
         dropped from 1 cm so that it settles within a few physics steps."""
         c, s = jnp.cos(yaw), jnp.sin(yaw)
@@ -187,8 +207,9 @@ class RoughTerrainEnv:
         """A fresh episode starting at a given (x, y, yaw) on the ground; ``route`` indexes route_names."""
         xy, heading = pose[:2], pose[2]
         route = jnp.asarray(route, jnp.int32)
-        qpos = self._resting_qpos(xy[0], xy[1], heading)
+        qpos = self.resting_qpos(xy[0], xy[1], heading)
         data = self._template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv), ctrl=jnp.zeros(self.mj_model.nu))
+        data = self.place(data)
         zero = jnp.zeros((), jnp.float32)
         s0, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], xy)
         obs = {
@@ -222,6 +243,15 @@ class RoughTerrainEnv:
         }
         return State(data, obs, zero, jnp.zeros((), bool), metrics, info)
 
+    def place(self, data):
+        """Body and geom poses from qpos (kinematics only) and the scene's lights: a reset state is then
+        rendered where it stands, not at the model's origin (or at the previous episode's last pose)."""
+        from mujoco import mjx
+
+        data = mjx.kinematics(self.mjx_model, data)
+        # Lights are in the worldbody: fixed poses, which only a full forward pass would fill in.
+        return data.tree_replace({"_impl.light_xpos": self._light_xpos, "_impl.light_xdir": self._light_xdir})
+
     def reset_done(self, state: State) -> State:
         """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over.
         ``step`` does this first; a policy that must see the new episode's first state calls it before acting
@@ -232,13 +262,15 @@ class RoughTerrainEnv:
         fresh.info["episode"] = state.info["episode"] + 1
         keep = {k: state.metrics[k] for k in state.metrics if k != "distance"}
         fresh.metrics.update(keep)
-        # Only the state fields are selected: MJX recomputes everything else from them in the next step.
+        # Only the state fields are selected (MJX recomputes everything else from them in the next step), then
+        # the kinematics, so that a restarted world's first frame is rendered at its new start.
         d, fd = state.data, fresh.data
         data = d.replace(
             qpos=jnp.where(state.done, fd.qpos, d.qpos), qvel=jnp.where(state.done, fd.qvel, d.qvel),
             ctrl=jnp.where(state.done, fd.ctrl, d.ctrl), time=jnp.where(state.done, fd.time, d.time),
             qacc_warmstart=jnp.where(state.done, fd.qacc_warmstart, d.qacc_warmstart),
             act=jnp.where(state.done, fd.act, d.act))
+        data = self.place(data)
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)  # noqa: E731
         info = pick(fresh.info, state.info)
         info["key"] = key  # every world advances its key, so later resets draw new starts
@@ -337,14 +369,30 @@ class RoughTerrainEnv:
             h, w = self.cfg.camera_size
             self._render_ctx[num_worlds] = mjx.create_render_context(
                 mjm=self.mj_model, nworld=num_worlds, cam_res=(w, h), use_textures=True, use_shadows=False,
-                render_rgb=[True], render_depth=[True], enabled_geom_groups=[0, 1, 2])
+                render_rgb=[True], render_depth=[True], enabled_geom_groups=[0, 1, 2],
+                render_skybox=self.world.terrain.sky is not None, enable_specular=False, enable_emission=False)
         return self._render_ctx[num_worlds]
+
+    def camera_frames(self, data):
+        """One world's data with every camera's world pose set from its body's pose and the mount: rigid,
+        or (``camera_mount="gimbal"``) with the body's roll and pitch taken out. Needs only the body poses
+        (``xpos``, ``xmat``), so it also serves data placed by kinematics alone (``sim.views``)."""
+        rot = data.xmat[self._cam_body]  # [ncam, 3, 3] body axes in the world
+        cam_xpos = data.xpos[self._cam_body] + jnp.einsum("cij,cj->ci", rot, self._cam_pos)
+        if self.cfg.camera_mount == "gimbal":
+            yaw = jnp.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+            c, s, z, o = jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw), jnp.ones_like(yaw)
+            rot = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
+        cam_xmat = jnp.einsum("cij,cjk->cik", rot, self._cam_mat).reshape(data.cam_xmat.shape)
+        return data.replace(cam_xpos=cam_xpos.astype(data.cam_xpos.dtype),
+                            cam_xmat=cam_xmat.astype(data.cam_xmat.dtype))
 
     def render_batch(self, data, rc):
         """Batched camera frames: RGB uint8 [B, H, W, 3] and depth float32 metres [B, H, W]."""
         from mujoco import mjx
 
         rcp = rc.pytree()
+        data = jax.vmap(self.camera_frames)(data)
         data = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.mjx_model, data, rcp)
         rgb, depth, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.mjx_model, data, rcp)
         rgb = jax.vmap(lambda x: mjx.get_rgb(rcp, 0, x))(rgb)
