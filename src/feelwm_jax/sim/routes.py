@@ -23,7 +23,7 @@ class Route:
     world: str  # the world map (envs/worlds/WORLD.json) the route lies in
     region: str
     goals: tuple[tuple[float, float], ...]
-    reference: tuple[tuple[float, float], ...]
+    reference: tuple[tuple[float, float], ...]  # the safe line, its corners rounded (spec: corner_radius)
     time_limit_s: float
     path: str = ""
 
@@ -83,6 +83,31 @@ def _points(spec: dict, key: str, path: Path, min_len: int) -> tuple[tuple[float
     return tuple((float(a), float(b)) for a, b in v)
 
 
+def fillet_polyline(points, radius: float, step: float = 0.5) -> tuple[tuple[float, float], ...]:
+    """The polyline with each corner replaced by a circular arc of ``radius`` (shrunk where a segment is too
+    short: each tangent point stays within 45 % of its segment), sampled every ~``step`` metres: the
+    line a careful driver takes through the vertices of a reference line."""
+    pts = np.asarray(points, np.float64)
+    out = [pts[0]]
+    for a, b, c in zip(pts[:-2], pts[1:-1], pts[2:], strict=True):
+        u, v = (b - a) / np.linalg.norm(b - a), (c - b) / np.linalg.norm(c - b)
+        turn = float(np.arccos(np.clip(u @ v, -1.0, 1.0)))
+        if turn < 1e-3 or radius <= 0:
+            out.append(b)
+            continue
+        t = min(radius * np.tan(turn / 2), 0.45 * np.linalg.norm(b - a), 0.45 * np.linalg.norm(c - b))
+        r = t / np.tan(turn / 2)
+        p0 = b - u * t
+        normal = np.array([-u[1], u[0]]) * np.sign(u[0] * v[1] - u[1] * v[0])
+        centre = p0 + normal * r
+        a0 = np.arctan2(*(p0 - centre)[::-1])
+        sweep = float(np.angle(np.exp(1j * (np.arctan2(*(b + v * t - centre)[::-1]) - a0))))
+        for f in np.linspace(0.0, 1.0, max(int(abs(sweep) * r / step), 2) + 1):
+            out.append(centre + r * np.array([np.cos(a0 + f * sweep), np.sin(a0 + f * sweep)]))
+    out.append(pts[-1])
+    return tuple((round(float(x), 4), round(float(y), 4)) for x, y in out)
+
+
 def parse_route(spec: dict, path: Path) -> Route:
     if not isinstance(spec, dict):
         raise SpecError(f"{path}: the top level must be an object")
@@ -94,6 +119,11 @@ def parse_route(spec: dict, path: Path) -> Route:
         raise SpecError(f"{path}: route field 'time_limit_s' must be a positive number, got {t!r}")
     goals = _points(spec, "goals", path, 2)
     reference = _points(spec, "reference", path, 2)
+    radius = spec.get("corner_radius", 0.0)
+    if not isinstance(radius, (int, float)) or isinstance(radius, bool) or radius < 0:
+        raise SpecError(f"{path}: route field 'corner_radius' must be a number >= 0, got {radius!r}")
+    if radius > 0:
+        reference = fillet_polyline(reference, float(radius))
     return Route(spec["name"], spec["world"], spec["region"], goals, reference, float(t), str(path))
 
 
