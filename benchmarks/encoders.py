@@ -1,4 +1,4 @@
-"""Frozen-encoder throughput and the goal ranking that chose the CPU default, printed as JSON.
+"""Frozen-encoder throughput and the frame ranking of the cheap encoders, printed as JSON.
 
     python benchmarks/encoders.py --json      # = feelwm bench encoders --json
     python benchmarks/encoders.py --dino vits14 vitb14 vitl14 --dino-sizes 224 448 --dino-batch 32   # on a GPU

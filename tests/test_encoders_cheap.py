@@ -36,9 +36,10 @@ def fitted_encoder(routes, tmp_path_factory):
     return encoders.load("patch_pca_white", path), path
 
 
-def test_default_encoder_ranks_near_frames_above_far_ones(routes):
+def test_training_free_encoder_ranks_near_frames_above_far_ones(routes):
     eval_routes, _ = routes
-    enc = encoders.load(encoders.DEFAULT_CPU, **encoders.options_for(config.cpu().model))
+    # patch_dct: the training-free encoder (the CPU default, patch_conv, is trained on the simulator's views).
+    enc = encoders.load("patch_dct", **encoders.options_for(config.cpu().model))
     encoders.check_matches(enc.spec, config.cpu().model)  # 16 tokens x 64, the cpu preset
     result = ranking.evaluate(enc.encode, enc.params, eval_routes)
     assert result["goals"] >= 30

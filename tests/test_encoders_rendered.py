@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from feelwm_jax import config, encoders
-from feelwm_jax.encoders import patch, ranking, rendered_routes
+from feelwm_jax.encoders import ranking, rendered_routes
 
 DRIVE = rendered_routes.DriveConfig(routes=("park",), offsets=(-1.0, 0.0, 1.0), start_s=(0.0, 6.0, 24.0),
                                     seconds=8.0, chunk_seconds=4.0)
@@ -31,7 +31,7 @@ def park(segments):
 
 
 def _default_encoder():
-    """The CPU default at the cpu preset's size, through the registry (training-free: no file)."""
+    """The CPU default at the cpu preset's size, through the registry (its trained weights ship in envs/)."""
     enc = encoders.load(encoders.DEFAULT_CPU, **encoders.options_for(config.cpu().model))
     encoders.check_matches(enc.spec, config.cpu().model)
     return enc
@@ -70,15 +70,13 @@ def test_default_encoder_ranks_near_rendered_frames_above_far_ones(park):
     enc = _default_encoder()
     result = ranking.evaluate(enc.encode, enc.params, [park])
     assert result["goals"] >= 50 and result["pairs"] > 500_000, result
-    # patch_dct measured 0.846 pair / 0.73 retrieval here (59 goals); on the three routes' 27 drives
-    # 0.852 / 0.975 (benchmarks/README.md). In its place, input-blind tokens scored 0.50, its tokens with
-    # the patch order shuffled 0.51, the frame's mean RGB-D in every token 0.76: all fail.
+    # patch_conv measured 0.936 pair / 0.79 retrieval here (58 goals); patch_dct 0.846 / 0.73 in the world
+    # of issue 7. In its place, input-blind tokens scored 0.50 and its tokens with the patch order
+    # shuffled fail (below). Since the scenery, a frame's mean RGB-D alone ranks park's frames at 0.93:
+    # along one route the colours change with position, so this along-route ranking no longer shows what
+    # layout buys; the heading questions of tests/test_goal_signal.py (with their shuffled control) do.
     assert result["pair_accuracy"] > 0.80, result
     assert result["retrieval_accuracy"] > 0.5, result
-    # Layout matters: one token of the frame's mean RGB-D scores 0.75.
-    mean_cfg = patch.PatchConfig(kind="pool", grid=1, dim=4)
-    mean_only = ranking.evaluate(lambda p, x: patch.encode(p, x, mean_cfg), patch.init_params(mean_cfg), [park])
-    assert mean_only["pair_accuracy"] < result["pair_accuracy"] - 0.05, (mean_only, result)
     # Encoders that must fail the threshold: input-blind tokens (0.5 by construction) and the default's own
     # tokens with the patch order shuffled per frame (the same content, no layout).
     blind = ranking.evaluate(lambda p, x: jnp.ones((x.shape[0], 16, 64)), {}, [park])

@@ -247,7 +247,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "source": str(episodes_dir.resolve()),
             "encoder": {**encoder.spec.to_dict(), "name": encoder_name,
-                        "weights": "encoder.npz" if fitted_here else (str(weights) if weights else None),
+                        "weights": "encoder.npz" if fitted_here else encoder.spec.weights,
                         "fitted_on_this_dataset": fitted_here},
             "proprio_channels": list(PROPRIO_CHANNELS),
             "proprio_window": window,

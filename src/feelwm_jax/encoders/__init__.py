@@ -10,12 +10,14 @@ Names:
 - ``dinov2`` (architecture read from the weights), ``dinov2_vit{s,b,l,g}14`` and ``..._reg`` (checked
   against the weights): DINOv2 final-norm patch tokens, 256 x 768 for ViT-B/14 at 224 px. Weights are
   required and local (``dinov2_weights.HOW_TO_GET``).
-- ``patch_dct`` (the CPU default, ``DEFAULT_CPU``), ``patch_pool``, ``patch_randproj``: training-free
-  per-patch maps (no weights).
+- ``patch_dct``, ``patch_pool``, ``patch_randproj``: training-free per-patch maps (no weights).
 - ``patch_pca_white``, ``patch_pca``: per-patch PCA of RGB-D pixels, fitted once on collected frames
   (``patch.fit_pca`` or ``feelwm encode --fit``) and loaded from that file.
+- ``patch_conv`` (the CPU default, ``DEFAULT_CPU``): a small conv encoder trained once to rank the
+  simulator's views by pose (``conv``; ``feelwm fit-encoder``), loaded from
+  ``envs/encoders/patch_conv.safetensors`` unless another file is given.
 
-``benchmarks/README.md`` has the goal-ranking accuracy that chose the default.
+``benchmarks/README.md`` (goal signal) has the measurement that chose the default.
 """
 
 from __future__ import annotations
@@ -28,19 +30,27 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax.encoders import dinov2, dinov2_weights, patch, preprocess
+from feelwm_jax.encoders import conv, dinov2, dinov2_weights, patch, preprocess
 from feelwm_jax.encoders.dinov2_weights import HOW_TO_GET, WeightsError
+from feelwm_jax.paths import envs_dir
 
-# Chosen by the goal-ranking measurement on rendered 64x64 RGB-D frames along the routes
-# (benchmarks/README.md; on the earlier procedural frames patch_pca_white had led).
-DEFAULT_CPU = "patch_dct"
+# Chosen by the goal-signal benchmark on rendered 64x64 RGB-D views (benchmarks/README.md: the only
+# encoder that meets the arc-choice targets on all three routes; judged on a terrain seed it was not
+# trained on). The training-free patch_dct is what the tiny preset's 2 x 2 grid uses.
+DEFAULT_CPU = "patch_conv"
 DINOV2_SIZE = 224
 
 _DINO_NAMES = {"dinov2": None} | {
     f"dinov2_{arch}{'_reg' if reg else ''}": (arch, reg) for arch in dinov2.ARCHS for reg in (False, True)
 }
 _PATCH_NAMES = {f"patch_{kind}": kind for kind in patch.KINDS}
-NAMES = tuple(_DINO_NAMES) + tuple(_PATCH_NAMES)
+CONV = "patch_conv"
+NAMES = tuple(_DINO_NAMES) + tuple(_PATCH_NAMES) + (CONV,)
+
+
+def default_conv_weights():
+    """The trained ``patch_conv`` that ships with the world (``feelwm fit-encoder`` writes it)."""
+    return envs_dir() / "encoders" / "patch_conv.safetensors"
 
 
 @dataclass(frozen=True)
@@ -140,13 +150,32 @@ def _load_patch(name: str, weights, image_size, grid, dim) -> Encoder:
     def encode(p, images):
         return patch.encode(p, images, cfg)
 
-    spec = EncoderSpec(
-        name=name, input_size=(cfg.image_size, cfg.image_size), channels="rgbd", grid=(cfg.grid, cfg.grid),
-        tokens_per_frame=cfg.num_tokens, token_dim=cfg.dim,
+    return Encoder(encode, params, _rgbd_spec(name, cfg.image_size, cfg.grid, cfg.dim, weights))
+
+
+def _rgbd_spec(name, image_size, grid, dim, weights) -> EncoderSpec:
+    return EncoderSpec(
+        name=name, input_size=(image_size, image_size), channels="rgbd", grid=(grid, grid),
+        tokens_per_frame=grid * grid, token_dim=dim,
         input_format="float32 [B, H, W, 4]: RGB in [0, 1], depth in metres (preprocess.rgbd)",
         weights=None if weights is None else str(weights),
     )
-    return Encoder(encode, params, spec)
+
+
+def _load_conv(weights, image_size, grid, dim) -> Encoder:
+    weights = default_conv_weights() if weights is None else weights
+    params, cfg, _ = conv.load(weights)
+    asked = {"image_size": image_size, "grid": grid, "dim": dim}
+    clash = [f"{k}: file has {getattr(cfg, k)}, asked for {v}" for k, v in asked.items()
+             if v is not None and v != getattr(cfg, k)]
+    if clash:
+        raise ValueError(f"{weights} was trained for another size: " + "; ".join(clash) + " (train one with "
+                         "`feelwm fit-encoder --grid G --dim E`, or use a training-free patch_dct)")
+
+    def encode(p, images):
+        return conv.encode(p, images, cfg)
+
+    return Encoder(encode, params, _rgbd_spec(CONV, cfg.image_size, cfg.grid, cfg.dim, weights))
 
 
 def load(name: str, weights=None, *, image_size: int | None = None, grid: int | None = None,
@@ -154,7 +183,8 @@ def load(name: str, weights=None, *, image_size: int | None = None, grid: int | 
          num_heads: int | None = None) -> Encoder:
     """The encode function, its parameters and its spec.
 
-    ``weights``: a local path (DINOv2 checkpoints, fitted patch encoders); never downloaded.
+    ``weights``: a local path (DINOv2 checkpoints, fitted patch encoders, a trained ``patch_conv``: by
+    default the one in ``envs/encoders``); never downloaded.
     ``image_size``: input side in pixels (DINOv2: 224; patch encoders: 64). ``grid`` / ``dim``: the
     training-free patch encoders' token grid and width (``options_for(model_cfg)``). ``with_cls``:
     DINOv2 tokens with the CLS token first. ``convention`` / ``num_heads``: see ``dinov2_weights.load``.
@@ -163,9 +193,11 @@ def load(name: str, weights=None, *, image_size: int | None = None, grid: int | 
         if grid is not None or dim is not None:
             raise ValueError(f"{name}: grid and dim come from the weights and image_size")
         return _load_dinov2(name, weights, image_size, with_cls, convention, num_heads)
-    if name in _PATCH_NAMES:
+    if name in _PATCH_NAMES or name == CONV:
         if with_cls or convention or num_heads:
             raise ValueError(f"{name}: with_cls, convention and num_heads apply to DINOv2 only")
+        if name == CONV:
+            return _load_conv(weights, image_size, grid, dim)
         return _load_patch(name, weights, image_size, grid, dim)
     raise ValueError(f"unknown encoder {name!r}; choose one of: {', '.join(NAMES)}")
 
@@ -185,6 +217,7 @@ __all__ = [
     "NAMES",
     "WeightsError",
     "check_matches",
+    "default_conv_weights",
     "load",
     "options_for",
     "prepare",

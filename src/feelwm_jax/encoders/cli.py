@@ -145,9 +145,11 @@ def cmd_bench_encoders(args) -> int:
 def register(sub, bench_sub) -> None:
     """Add ``encode`` to the top-level subparsers and ``encoders`` to ``bench``'s."""
     e = sub.add_parser("encode", help="encode images into frozen-encoder patch tokens (.npy)")
-    e.add_argument("--encoder", required=True, help="dinov2, dinov2_vit{s,b,l,g}14[_reg], patch_dct (CPU "
-                                                    "default), patch_pool, patch_randproj, patch_pca_white, patch_pca")
-    e.add_argument("--weights", default=None, help="local weights (DINOv2 checkpoint, fitted patch encoder)")
+    e.add_argument("--encoder", required=True, help="dinov2, dinov2_vit{s,b,l,g}14[_reg], patch_conv (CPU "
+                                                    "default), patch_dct, patch_pool, patch_randproj, patch_pca_white, "
+                                                    "patch_pca")
+    e.add_argument("--weights", default=None, help="local weights (DINOv2 checkpoint, fitted patch encoder, a "
+                                                   "trained patch_conv other than the shipped one)")
     e.add_argument("--images", nargs="+", required=True, help="PNG/JPEG or .npy frames, encoded in this order")
     e.add_argument("--depth", nargs="+", default=None, help="depth per image: .npy metres or 16-bit PNG mm")
     e.add_argument("--out", required=True, help="tokens .npy: float32 [num_images, tokens, dim]")
@@ -159,7 +161,7 @@ def register(sub, bench_sub) -> None:
     e.add_argument("--batch-size", type=int, default=32)
     e.set_defaults(func=cmd_encode)
 
-    b = bench_sub.add_parser("encoders", help="encoder images/s (compile apart) and the CPU default's ranking")
+    b = bench_sub.add_parser("encoders", help="encoder images/s (compile apart) and the cheap encoders' frame ranking")
     b.add_argument("--dino", nargs="*", default=["vits14", "vitb14"], help="DINOv2 archs at random init")
     b.add_argument("--dino-sizes", type=int, nargs="*", default=[224, 112])
     b.add_argument("--dino-batch", type=int, default=8)

@@ -204,22 +204,29 @@ def save(path: str | Path, params: dict, cfg: PatchConfig) -> None:
     save_file({k: np.asarray(v, np.float32) for k, v in params.items()}, str(path), metadata=meta)
 
 
-def load(path: str | Path) -> tuple[dict, PatchConfig]:
-    """(params, config) from ``save``; the error says what is wrong with anything else."""
+def read_encoder_file(path: str | Path, fmt: str, what: str, how_to_make: str) -> tuple[dict, dict]:
+    """(numpy tensors, metadata) of a saved encoder file whose metadata format is ``fmt``; the errors say
+    what is wrong (no file: ``how_to_make``; a damaged file; another kind of file)."""
     from safetensors import safe_open
 
     path = Path(path).expanduser()
     if not path.is_file():
-        raise FileNotFoundError(f"no patch-encoder file at {path}: fit one with "
-                                "feelwm_jax.encoders.patch.fit_pca(frames, cfg) and save(path, params, cfg)")
+        raise FileNotFoundError(f"no {what} file at {path}: {how_to_make}")
     try:
         with safe_open(str(path), framework="numpy") as f:
             meta = f.metadata() or {}
-            params = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as err:  # safetensors raises its own error types on a damaged file
         raise ValueError(f"{path}: not a readable safetensors file ({type(err).__name__}: {err})") from err
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a saved patch encoder (metadata format {meta.get('format')!r})")
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path} is not a saved {what} (metadata format {meta.get('format')!r})")
+    return tensors, meta
+
+
+def load(path: str | Path) -> tuple[dict, PatchConfig]:
+    """(params, config) from ``save``; the error says what is wrong with anything else."""
+    params, meta = read_encoder_file(path, FORMAT, "patch encoder", "fit one with feelwm_jax.encoders.patch."
+                                     "fit_pca(frames, cfg) and save(path, params, cfg)")
     cfg = PatchConfig(**json.loads(meta["config"]))
     expected = {"mean": (cfg.patch_dim,), "proj": (cfg.patch_dim, cfg.dim)}
     got = {k: tuple(v.shape) for k, v in params.items()}
