@@ -126,6 +126,29 @@ def test_vmap_over_environments_equals_separate_calls():
         np.testing.assert_allclose(batched.elite_std[i], single.elite_std, atol=1e-6)
 
 
+def test_plan_batch_with_one_call_for_all_robots_equals_separate_plans():
+    """``plan_batch`` takes a rollout over every robot's candidates at once (the true-view oracle renders
+    them in one call): same plans as one ``plan`` per robot."""
+    cfg = plan.PlannerConfig(num_candidates=32, iterations=2)
+    starts = jnp.array([[0.0, 0.0, 0.0], [0.5, -0.5, 0.3]])
+    goals = tokens_at(jnp.array([[2.5, 0.0], [2.0, 1.0]]))
+    keys = jax.random.split(jax.random.key(7), 2)
+    calls = []
+
+    def all_at_once(s, a):  # a [B, K, H, 4]
+        calls.append(a.shape)
+        return jax.vmap(toy_rollout)(s, a)
+
+    both = jax.jit(lambda s, g, k: plan.plan_batch(all_at_once, s, g, k, 1.0, cfg))(starts, goals, keys)
+    assert calls == [(2, 32, 8, 4)]  # traced once per CEM iteration body, with every robot's candidates
+    for i in range(2):
+        single = plan.plan(toy_rollout, starts[i], goals[i], keys[i], 1.0, cfg)
+        np.testing.assert_allclose(both.actions[i], single.actions, atol=1e-6)
+        np.testing.assert_allclose(both.elite_scores[i], single.elite_scores, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\[B, N, E\]"):
+        plan.plan_batch(all_at_once, starts, goals[0], keys, 1.0, cfg)
+
+
 def test_warm_start_shifts_by_elapsed_time():
     cfg = plan.PlannerConfig()
     rates = jnp.arange(8.0)[:, None] * jnp.ones((1, 3))
@@ -135,6 +158,25 @@ def test_warm_start_shifts_by_elapsed_time():
     shifted = np.asarray(plan.shift_plan(rates, cfg, elapsed_s=1.0))[:, 0]
     np.testing.assert_allclose(shifted, [5, 5, 5, 5, 6, 6, 7, 0.5])  # past the horizon: prior mean
     np.testing.assert_allclose(plan.shift_plan(rates, cfg, 0.0), rates)
+
+
+def test_correlated_noise_is_unit_variance_ar1():
+    """Each step's draw stays N(0, 1); neighbours correlate by exp(-dt / tau), so short steps move
+    together and tau = 0 gives independent draws."""
+    cfg = dataclasses.replace(plan.PlannerConfig(), noise_correlation_s=2.0, num_candidates=4000)
+    eps = np.asarray(plan.sampling_noise(jax.random.key(3), cfg)).reshape(-1, cfg.horizon, 3)
+    np.testing.assert_allclose(eps.std(axis=0), 1.0, atol=0.03)
+    dt = np.asarray(cfg.step_durations_s)
+    for h in range(1, cfg.horizon):
+        corr = np.mean(eps[:, h] * eps[:, h - 1]) / (eps[:, h].std() * eps[:, h - 1].std())
+        assert abs(corr - np.exp(-dt[h] / 2.0)) < 0.03, (h, corr)
+    a = plan.ar1_filter(cfg)
+    np.testing.assert_allclose((a**2).sum(1), 1.0, rtol=1e-12)
+    assert np.all(np.triu(a, 1) == 0)
+    independent = np.asarray(plan.sampling_noise(jax.random.key(3), dataclasses.replace(cfg, noise_correlation_s=0.0)))
+    assert abs(np.corrcoef(independent[..., 0, 0].ravel(), independent[..., 1, 0].ravel())[0, 1]) < 0.03
+    with pytest.raises(ValueError, match="noise_correlation_s"):
+        plan.PlannerConfig(noise_correlation_s=-1.0)
 
 
 def test_bad_input_is_refused():

@@ -9,8 +9,9 @@ dpsi/dt) under a fixed step-duration schedule; a candidate's pose changes are ra
 
 The world model enters as a function (as mctx takes ``recurrent_fn``):
 ``rollout_fn(model_ctx, actions [K, H, 4]) -> Rollout(final_tokens [K, N, E], risk [K, H] | None)``.
-``plan`` is unbatched (one robot); ``jax.vmap`` it over environments. Shapes: K candidates,
-H horizon, I iterations, N patches, E token dim.
+``plan`` is unbatched (one robot); ``jax.vmap`` it over environments, or use ``plan_batch`` with a
+rollout that takes every robot's candidates in one call. Shapes: B robots, K candidates, H horizon,
+I iterations, N patches, E token dim.
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ class PlannerConfig:
     prior_mean: tuple[float, float, float] = (0.5, 0.0, 0.0)  # action prior at the first iteration
     prior_std: tuple[float, float, float] = (0.4, 0.02, 0.5)
     min_std: tuple[float, float, float] = (0.02, 0.005, 0.02)  # std floor
+    goal_objective: str = "cosine"  # the goal term s_goal: see GOAL_OBJECTIVES (paper: "cosine")
+    # Correlation time (s) of the sampling noise along the horizon (AR(1) with rho = exp(-dt / tau) per step);
+    # 0: independent per step. See sampling_noise.
+    noise_correlation_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.num_candidates < 1:
@@ -58,6 +63,10 @@ class PlannerConfig:
             raise ValueError(f"step durations must be positive, got {self.step_durations_s}")
         if any(lo > hi for lo, hi in zip(self.rate_low, self.rate_high, strict=True)):
             raise ValueError(f"rate_low {self.rate_low} exceeds rate_high {self.rate_high}")
+        if self.noise_correlation_s < 0:
+            raise ValueError(f"noise_correlation_s must be >= 0, got {self.noise_correlation_s}")
+        if self.goal_objective not in GOAL_OBJECTIVES:
+            raise ValueError(f"goal_objective must be one of {GOAL_OBJECTIVES}, got {self.goal_objective!r}")
 
     @property
     def horizon(self) -> int:
@@ -91,6 +100,30 @@ def goal_similarity(final_tokens: jax.Array, goal_tokens: jax.Array) -> jax.Arra
     return jnp.mean(dot / jnp.maximum(norms, _EPS), axis=-1)
 
 
+# The goal term. "cosine": the paper's mean per-patch cosine. "neg_l1" / "neg_l2": minus the mean absolute /
+# squared difference of layer-normed tokens (V-JEPA 2-AC uses L1 on layer-normed tokens, DINO-WM MSE).
+# Masking patches that never change is no option here: a patch that is the same for every candidate adds
+# the same value to each, which the standardization across the pool removes exactly.
+GOAL_OBJECTIVES = ("cosine", "neg_l1", "neg_l2")
+
+
+def _layer_norm(x: jax.Array) -> jax.Array:
+    mu = jnp.mean(x, axis=-1, keepdims=True)
+    return (x - mu) / jnp.sqrt(jnp.var(x, axis=-1, keepdims=True) + 1e-6)
+
+
+def goal_score(final_tokens: jax.Array, goal_tokens: jax.Array, objective: str = "cosine") -> jax.Array:
+    """s_goal per candidate (higher is closer): final_tokens [K, N, E], goal_tokens [N, E] -> [K]."""
+    if objective == "cosine":
+        return goal_similarity(final_tokens, goal_tokens)
+    diff = _layer_norm(final_tokens) - _layer_norm(goal_tokens)[None]
+    if objective == "neg_l1":
+        return -jnp.mean(jnp.abs(diff), axis=(-2, -1))
+    if objective == "neg_l2":
+        return -jnp.mean(diff * diff, axis=(-2, -1))
+    raise ValueError(f"goal objective must be one of {GOAL_OBJECTIVES}, got {objective!r}")
+
+
 def standardize(x: jax.Array) -> jax.Array:
     """(x - mean) / std across the pool, ignoring NaNs; all-equal pools map to 0 (no preference)."""
     mean = jnp.nanmean(x)
@@ -105,9 +138,10 @@ def combine(s_goal: jax.Array, r_fail: jax.Array | None, lambda_fail) -> jax.Arr
     return standardize(s_goal) - lambda_fail * standardize(r_fail)
 
 
-def score(final_tokens, risk, goal_tokens, lambda_fail) -> tuple[jax.Array, jax.Array, jax.Array]:
+def score(final_tokens, risk, goal_tokens, lambda_fail, objective: str = "cosine"
+          ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Separable score per candidate -> (score [K], s_goal [K], r_fail [K]; zeros when goal-only)."""
-    s_goal = goal_similarity(final_tokens, goal_tokens)
+    s_goal = goal_score(final_tokens, goal_tokens, objective)
     r_fail = None if risk is None else jnp.mean(risk, axis=-1)
     s = combine(s_goal, r_fail, lambda_fail)
     return s, s_goal, jnp.zeros_like(s_goal) if r_fail is None else r_fail
@@ -136,8 +170,85 @@ def to_actions(rates: jax.Array, cfg: PlannerConfig) -> jax.Array:
 
 
 def sampling_noise(key, cfg: PlannerConfig) -> jax.Array:
-    """The standard-normal draws of every iteration [I, K, H, 3] (exposed for parity checks)."""
-    return jax.random.normal(key, (cfg.iterations, cfg.num_candidates, cfg.horizon, 3))
+    """The unit-variance draws of every iteration [I, K, H, 3] (exposed for parity checks).
+
+    Independent per step, or (``noise_correlation_s`` = tau > 0) an AR(1) sequence along the horizon,
+    eps_h = rho_h eps_{h-1} + sqrt(1 - rho_h^2) xi_h with rho_h = exp(-dt_h / tau): each candidate is then
+    a smooth sequence rather than 8 unrelated rates. With the horizon's steps lasting 0.1 ... 1.0 s, the
+    endpoint hardly depends on the first 0.1 s steps, so with independent noise the steps that are
+    executed before the next replan are what the score selects least."""
+    xi = jax.random.normal(key, (cfg.iterations, cfg.num_candidates, cfg.horizon, 3))
+    if cfg.noise_correlation_s <= 0:
+        return xi
+    return jnp.einsum("hj,ikjc->ikhc", jnp.asarray(ar1_filter(cfg), xi.dtype), xi)
+
+
+def ar1_filter(cfg: PlannerConfig) -> np.ndarray:
+    """The AR(1) recursion of ``sampling_noise`` as a lower-triangular map [H, H] from independent draws:
+    eps = A xi, A[h, j] = sqrt(1 - rho_j^2) prod_{j < k <= h} rho_k (rho_0 = 0: eps_0 = xi_0)."""
+    rho = np.exp(-np.asarray(cfg.step_durations_s, np.float64) / cfg.noise_correlation_s)
+    rho[0] = 0.0
+    h = len(rho)
+    a = np.zeros((h, h))
+    for i in range(h):
+        for j in range(i + 1):
+            a[i, j] = np.sqrt(1.0 - rho[j] ** 2) * np.prod(rho[j + 1:i + 1])
+    return a
+
+
+def plan_batch(
+    rollout_fn: Callable[[Any, jax.Array], Rollout],
+    model_ctx: Any,
+    goal_tokens: jax.Array,
+    keys,
+    lambda_fail,
+    cfg: PlannerConfig,
+    init_mean: jax.Array | None = None,
+) -> Plan:
+    """CEM for B robots at once, with a batched ``rollout_fn(model_ctx, actions [B, K, H, 4]) ->
+    Rollout(final_tokens [B, K, N, E], risk [B, K, H] | None)``: one call per iteration for all robots'
+    candidates (what a renderer with a fixed world count needs: the true-view oracle). The CEM itself
+    is per robot (vmapped). ``lambda_fail`` is traced: changing it does not recompile.
+
+    goal_tokens [B, N, E]; keys [B]; init_mean [B, H, 3] warm-start rates (see ``shift_plan``), else the
+    prior. Returns a Plan with a leading B axis. Deterministic given ``keys``. NaN scores rank last.
+    """
+    if goal_tokens.ndim != 3:
+        raise ValueError(f"goal tokens must be [B, N, E], got shape {tuple(goal_tokens.shape)}")
+    b, h, m = goal_tokens.shape[0], cfg.horizon, cfg.num_elites
+    low, high = jnp.asarray(cfg.rate_low), jnp.asarray(cfg.rate_high)
+    floor = jnp.asarray(cfg.min_std)
+    mean0 = jnp.broadcast_to(jnp.asarray(cfg.prior_mean), (b, h, 3)) if init_mean is None else init_mean
+    if mean0.shape != (b, h, 3):
+        raise ValueError(f"init_mean must be [B, H, 3] = {(b, h, 3)}, got {mean0.shape}")
+    std0 = jnp.broadcast_to(jnp.asarray(cfg.prior_std), (b, h, 3))
+
+    def refit(rates, final_tokens, risk, goal):  # one robot: rates [K, H, 3]
+        s, s_goal, r_fail = score(final_tokens, risk, goal, lambda_fail, cfg.goal_objective)
+        is_nan = jnp.isnan(s)
+        top, idx = jax.lax.top_k(jnp.where(is_nan, -jnp.inf, s), m)
+        elites = rates[idx]  # [M, H, 3]
+        mean = jnp.mean(elites, axis=0)
+        std = jnp.maximum(jnp.std(elites, axis=0), floor)
+        return mean, std, (top, s_goal[idx], r_fail[idx], jnp.mean(is_nan.astype(jnp.float32)))
+
+    def iteration(carry, noise):  # noise [B, K, H, 3]
+        mean, std = carry
+        rates = jnp.clip(mean[:, None] + std[:, None] * noise, low, high)  # [B, K, H, 3]
+        out = rollout_fn(model_ctx, to_actions(rates, cfg))
+        if out.final_tokens.shape[2:] != goal_tokens.shape[1:]:
+            raise ValueError(
+                f"goal tokens must match the predicted tokens [N, E] = {out.final_tokens.shape[2:]}, "
+                f"got {tuple(goal_tokens.shape[1:])}"
+            )
+        mean, std, info = jax.vmap(refit)(rates, out.final_tokens, out.risk, goal_tokens)
+        return (mean, std), (mean, std, *info)
+
+    noise = jnp.moveaxis(jax.vmap(lambda k: sampling_noise(k, cfg))(keys), 1, 0)  # [I, B, K, H, 3]
+    _, per_iter = jax.lax.scan(iteration, (mean0, std0), noise)
+    means, stds, tops, goals, risks, nans = (jnp.moveaxis(x, 0, 1) for x in per_iter)  # [B, I, ...]
+    final = means[:, -1]  # the mean of the final elite set
+    return Plan(to_actions(final, cfg), final, means, stds, tops, goals, risks, nans)
 
 
 def plan(
@@ -149,44 +260,15 @@ def plan(
     cfg: PlannerConfig,
     init_mean: jax.Array | None = None,
 ) -> Plan:
-    """CEM for one robot. ``lambda_fail`` is traced: changing it does not recompile.
-
-    goal_tokens [N, E]; init_mean [H, 3] warm-start rates (see ``shift_plan``), else the prior.
-    Deterministic given ``key``. NaN scores rank last.
-    """
+    """CEM for one robot (``plan_batch`` with one robot): ``rollout_fn(model_ctx, actions [K, H, 4]) ->
+    Rollout(final_tokens [K, N, E], risk [K, H] | None)``; goal_tokens [N, E]; init_mean [H, 3] warm-start
+    rates, else the prior. Deterministic given ``key``; ``jax.vmap`` it over environments."""
     if goal_tokens.ndim != 2:
         raise ValueError(f"goal tokens must be [N, E], got shape {tuple(goal_tokens.shape)}")
-    h, m = cfg.horizon, cfg.num_elites
-    low, high = jnp.asarray(cfg.rate_low), jnp.asarray(cfg.rate_high)
-    floor = jnp.asarray(cfg.min_std)
-    mean0 = jnp.broadcast_to(jnp.asarray(cfg.prior_mean), (h, 3)) if init_mean is None else init_mean
-    if mean0.shape != (h, 3):
-        raise ValueError(f"init_mean must be [H, 3] = {(h, 3)}, got {mean0.shape}")
-    std0 = jnp.broadcast_to(jnp.asarray(cfg.prior_std), (h, 3))
-
-    def iteration(carry, noise):
-        mean, std = carry
-        rates = jnp.clip(mean[None] + std[None] * noise, low, high)  # [K, H, 3]
-        out = rollout_fn(model_ctx, to_actions(rates, cfg))
-        if out.final_tokens.shape[1:] != goal_tokens.shape:
-            raise ValueError(
-                f"goal tokens must match the predicted tokens [N, E] = {out.final_tokens.shape[1:]}, "
-                f"got {tuple(goal_tokens.shape)}"
-            )
-        s, s_goal, r_fail = score(out.final_tokens, out.risk, goal_tokens, lambda_fail)
-        is_nan = jnp.isnan(s)
-        top, idx = jax.lax.top_k(jnp.where(is_nan, -jnp.inf, s), m)
-        elites = rates[idx]  # [M, H, 3]
-        mean = jnp.mean(elites, axis=0)
-        std = jnp.maximum(jnp.std(elites, axis=0), floor)
-        info = (mean, std, top, s_goal[idx], r_fail[idx], jnp.mean(is_nan.astype(jnp.float32)))
-        return (mean, std), info
-
-    _, (means, stds, tops, goals, risks, nans) = jax.lax.scan(
-        iteration, (mean0, std0), sampling_noise(key, cfg)
-    )
-    final = means[-1]  # the mean of the final elite set
-    return Plan(to_actions(final, cfg), final, means, stds, tops, goals, risks, nans)
+    one = lambda x: jnp.asarray(x)[None]  # noqa: E731
+    out = plan_batch(jax.vmap(rollout_fn), jax.tree.map(one, model_ctx), goal_tokens[None], key[None], lambda_fail,
+                     cfg, None if init_mean is None else init_mean[None])
+    return jax.tree.map(lambda x: x[0], out)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -229,8 +311,7 @@ def make_batched_planner(model_cfg: ModelConfig, cfg: PlannerConfig, fast: bool 
     check_planner_matches_model(cfg, model_cfg)
 
     def planner(params, ctx, goal, keys, lambda_fail, init_mean=None):
-        rollout_fn = world_model_rollout(params, model_cfg, fast)
-        one = lambda c, g, k, m: plan(rollout_fn, c, g, k, lambda_fail, cfg, init_mean=m)
-        return jax.vmap(one)(ctx, goal, keys, init_mean)
+        rollout_fn = jax.vmap(world_model_rollout(params, model_cfg, fast))
+        return plan_batch(rollout_fn, ctx, goal, keys, lambda_fail, cfg, init_mean)
 
     return jax.jit(planner)
