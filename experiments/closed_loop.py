@@ -5,7 +5,9 @@ park, forest and hill with image goals, and write the report folder.
     python experiments/closed_loop.py --dataset runs/ds --episodes 4 --candidates 16 --iterations 1   # CPU
 
 Compared: visual-only WM, Feel-WM w/o prop., Feel-WM (lambda_fail = 1), the same Feel-WM at
-lambda_fail = 0 (score ablation), the privileged reference-line follower and straight-to-goal pursuit.
+lambda_fail = 0 (score ablation), the true-view oracle (the same CEM scoring true rendered views: the
+ceiling of goal-image following with this encoder), the privileged reference-line follower and
+straight-to-goal pursuit of the goal images' positions at the planner's top speed.
 Training is ``feelwm train`` per variant into RUNS/<variant> (reused when finished with the same step
 count, resumed when interrupted); goal images are recorded once per route and cached in OUT/goals; the
 report is rewritten after every route, so an interrupted run keeps what it measured.

@@ -1,6 +1,7 @@
 """The compiled closed loop: same result as stepping it one control step at a time, replans on schedule,
-the reference controllers act as specified, and its log yields every episode metric. Tiny world model at
-random init on 2 worlds, plus one world each for the reference-line follower and straight-to-goal."""
+the reference controllers act as specified, the true-view oracle scores true endpoint views, and its log
+yields every episode metric. Tiny world model at random init on 2 worlds, plus one world each for the
+reference-line follower, straight-to-goal and the oracle; and the oracle driving a short park section."""
 
 import dataclasses
 
@@ -15,8 +16,8 @@ from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
 
-B, STEPS = 4, 6
-WORLDS = (2, 1, 1)  # model, reference follower, straight to goal
+B, STEPS = 5, 6
+WORLDS = (2, 1, 1, 1)  # model, reference follower, straight to goal, true-view oracle
 
 
 @pytest.fixture(scope="module")
@@ -32,14 +33,15 @@ def loop_run():
     n_goals = jnp.full(B, goal_xy.shape[1])
     stats = (np.zeros(21), np.ones(21))
     state = benv.reset_keys(jax.random.key(0))
-    methods = [Method("wm", "model", mcfg, 1.0), Method("ref", "reference"), Method("straight", "straight")]
+    methods = [Method("wm", "model", mcfg, 1.0), Method("ref", "reference"), Method("straight", "straight"),
+               Method("oracle", "oracle")]
     probe = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)),
                        goal_xy, n_goals, stats)
     ls0 = probe.init(state, jax.random.key(1))
     goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
     loop = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats,
                       video_worlds=(0, 3))
-    params = (params, None, None)
+    params = (params, None, None, None)
     ls, log = loop.make_run(STEPS)(params, ls0)
     return loop, params, ls0, ls, jax.device_get(log), route
 
@@ -91,19 +93,34 @@ def _pursuit_action(line, pose, lookahead, speed, cfg):
 
 
 def test_reference_controllers_pursue_their_lines(loop_run):
+    from feelwm_jax.sim import control as ctl
+
     loop, _, _, _, log, route = loop_run
     cfg = loop.env.cfg
     ref_w, straight_w = WORLDS[0], WORLDS[0] + 1
-    # From the pose before each step: the follower pursues the safe reference line, straight-to-goal the
-    # route's goal line (on park the two lines coincide; forest and hill detour), both at the baseline speed.
+    # From the pose before each step: the follower pursues the safe reference line at the baseline speed;
+    # straight-to-goal heads for the current goal's position at the planner's top speed.
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     for i in range(1, STEPS):
-        for w, line in ((ref_w, route.reference), (straight_w, route.goals)):
-            pose = log["pose"][i - 1, w].astype(np.float64)
-            expect = _pursuit_action(line, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)
-            np.testing.assert_allclose(log["action"][i, w], expect, atol=1e-4)
+        pose = log["pose"][i - 1, ref_w].astype(np.float64)
+        expect = _pursuit_action(route.reference, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)
+        np.testing.assert_allclose(log["action"][i, ref_w], expect, atol=1e-4)
+        pose = log["pose"][i - 1, straight_w]
+        goal = np.asarray(loop.goal_xy)[straight_w, log["goal_index"][i - 1, straight_w]]
+        v, om = ctl.pursue_point(f32(pose[:2]), f32(pose[5]), f32(goal), f32(loop.pcfg.rate_high[0]), cfg.control)
+        np.testing.assert_allclose(log["action"][i, straight_w], np.asarray(ctl.twist_to_pose_change(v, om, f32(0.1))),
+                                   atol=1e-4)
+    assert loop.straight_speed == 1.0
     for w in (ref_w, straight_w):
         assert log["pose"][-1, w, 0] > log["pose"][0, w, 0]
         assert np.all(log["action"][:, w, 0] > 0)
+    # The oracle executes its own CEM plan (steps 0-3 from one plan), like the model worlds.
+    o = WORLDS[0] + 2
+    for i in (1, 2, 3):
+        np.testing.assert_array_equal(log["plan_rates"][i, o], log["plan_rates"][0, o])
+    np.testing.assert_allclose(log["action"][1, o],
+                               np.asarray(plan.to_actions(jnp.asarray(log["plan_rates"][1, o]), loop.pcfg))[1],
+                               atol=1e-6)
     # Camera frames of the requested worlds are logged.
     assert log["rgb"].shape == (STEPS, 2, *cfg.camera_size, 3) and log["rgb"].dtype == np.uint8
 
@@ -122,3 +139,34 @@ def test_log_gives_every_metric(loop_run):
     assert agg["n"] == WORLDS[0]
     for key in ("success", "progress", "roughness", "yaw_vibration", "rollover", "collision", "stall"):
         assert key in agg and agg[key]["low"] <= agg[key]["mean"] <= agg[key]["high"]
+
+
+def test_oracle_rollout_renders_the_true_endpoint_views(loop_run):
+    """The oracle's candidate tokens are the encoder's tokens of the view rendered where the candidate's
+    pose changes end: a zero-motion candidate sees what the robot sees now."""
+    loop, _, ls0, _, _, _ = loop_run
+    o = slice(WORLDS[0] + 2, WORLDS[0] + 3)
+    pose = jnp.stack([ls0.env.obs["pose"][o, 0], ls0.env.obs["pose"][o, 1], ls0.env.obs["pose"][o, 5]], -1)
+    still = jnp.zeros((1, loop.pcfg.num_candidates, loop.pcfg.horizon, 4)).at[..., 3].set(0.1)
+    out = jax.jit(loop._oracle_rollout)(pose, still)
+    assert out.risk is None and out.final_tokens.shape == (1, loop.pcfg.num_candidates, 4, 16)
+    np.testing.assert_allclose(np.asarray(out.final_tokens[0, 0]), np.asarray(ls0.tokens[o][0, -1]), atol=1e-4)
+    ahead = still.at[0, 1, :, 0].set(0.3)  # candidate 1 drives 2.4 m ahead: another view
+    moved = jax.jit(loop._oracle_rollout)(pose, ahead).final_tokens
+    assert float(jnp.abs(moved[0, 1] - moved[0, 0]).mean()) > 1e-3
+
+
+def test_oracle_completes_a_short_park_section(tmp_path):
+    from feelwm_jax.eval.episodes import run_route
+    from feelwm_jax.eval.goals import load_or_record_goals
+    from feelwm_jax.sim.routes import load_route, section
+
+    route = section(load_route("park"), 1)
+    goals = load_or_record_goals(tmp_path, [route], log=lambda m: None)[route.name]
+    enc = encoders.load(encoders.DEFAULT_CPU, grid=4, dim=64)
+    pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=16, iterations=2)
+    res = run_route(route, [Method("True-view oracle", "oracle")], (None,), enc, (np.zeros(21), np.ones(21)), goals,
+                    1, pcfg, chunk_steps=40, log=lambda m: None)
+    (trace,) = res.traces
+    assert trace.end == "arrived" and trace.metrics["success"], (trace.end, trace.metrics)
+    assert res.methods[0]["kind"] == "oracle" and res.methods[0]["lambda_fail"] is None

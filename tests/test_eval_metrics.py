@@ -208,3 +208,22 @@ def test_advance_goal_jax_matches_numpy():
     assert isinstance(got, jax.Array)
     np.testing.assert_array_equal(np.asarray(got), [1, 0, 2, 2, 1])
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_a_goal_passed_to_one_side_advances():
+    """The case that stranded a greedy true-view planner: it passed a goal 1.2 m to its side (outside the
+    1 m radius). Once beyond the goal's cross-line (perpendicular to the route there) and within the pass
+    corridor, the pointer moves on; before it, or far off to the side, it does not."""
+    goals = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]])
+    beside_behind = np.array([4.6, 1.2])  # not yet past goal 1
+    beside_past = np.array([5.3, 1.2])  # past it, 1.2 m to its left
+    assert advance_goal(1, beside_behind, goals, 3, 1.0, 3.0) == 1
+    assert advance_goal(1, beside_past, goals, 3, 1.0, 3.0) == 2
+    assert advance_goal(1, beside_past, goals, 3, 1.0) == 1  # the radius-only rule strands it
+    assert advance_goal(1, np.array([5.5, 4.0]), goals, 3, 1.0, 3.0) == 1  # past but 4 m off: not this goal
+    # At a bend the cross-line follows the route's direction at the goal (from goal k-1 to goal k+1).
+    bend = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 5.0]])
+    assert advance_goal(1, np.array([5.6, 0.9]), bend, 3, 0.5, 3.0) == 2
+    assert advance_goal(1, np.array([4.0, -0.9]), bend, 3, 0.5, 3.0) == 1
+    f = jax.jit(lambda i, p: advance_goal(i, p, jnp.asarray(goals), 3, 1.0, 3.0))
+    assert int(f(1, jnp.asarray(beside_past))) == 2 and int(f(1, jnp.asarray(beside_behind))) == 1

@@ -238,8 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_collect(sub, bsub)  # `feelwm collect`
     from feelwm_jax.eval.cli import register as register_eval
+    from feelwm_jax.eval.cli import register_bench as register_goal_signal_bench
+    from feelwm_jax.eval.cli import register_fit_encoder
 
     register_eval(sub)  # `feelwm eval closed-loop`
+    register_goal_signal_bench(bsub)  # `feelwm bench goal-signal`
+    register_fit_encoder(sub)  # `feelwm fit-encoder`
     from feelwm_jax.eval.bench import register_bench as register_closed_loop_bench
 
     register_closed_loop_bench(bsub)  # `feelwm bench closed-loop`

@@ -22,7 +22,7 @@ from feelwm_jax.eval import say
 class DemoConfig:
     out: str = "runs/demo"
     preset: str = "cpu"
-    encoder: str = "patch_dct"
+    encoder: str = "patch_conv"  # encoders.DEFAULT_CPU
     collect_episodes: int = 16
     collect_seconds: float = 20.0
     collect_worlds: int = 16
@@ -33,7 +33,7 @@ class DemoConfig:
     episodes: int = 2  # per method
     candidates: int = 16
     iterations: int = 1
-    goal_spacing_m: float = 3.0
+    goal_spacing_m: float = 5.0  # eval.goals.GOAL_SPACING_M
     seed: int = 0
 
 

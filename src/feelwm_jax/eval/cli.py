@@ -1,13 +1,20 @@
-"""``feelwm eval closed-loop``, and the protocol flags it shares with ``experiments/closed_loop.py``."""
+"""``feelwm eval closed-loop`` (and the protocol flags it shares with ``experiments/closed_loop.py``),
+``feelwm bench goal-signal`` and ``feelwm fit-encoder``."""
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
+GOAL_SPACING_M = 5.0  # = eval.goals.GOAL_SPACING_M (kept here so that building the parser imports nothing heavy)
+
 
 def cmd_eval_closed_loop(args) -> int:
+    import numpy as np
+
+    from feelwm_jax import encoders, plan
     from feelwm_jax.eval.closed_loop import LoopConfig, Method
     from feelwm_jax.eval.models import load_model
     from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
@@ -15,9 +22,17 @@ def cmd_eval_closed_loop(args) -> int:
     if args.episodes < 1:
         print("error: --episodes must be >= 1", file=sys.stderr)
         return 2
+    if not args.ckpt and not args.controllers:
+        print("error: nothing to evaluate: give --ckpt and/or --controllers", file=sys.stderr)
+        return 2
     try:
         models = [load_model(c, args.dataset) for c in args.ckpt]
-        encoder, stats = shared_encoder(models)
+        if models:
+            encoder, stats = shared_encoder(models)
+        else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
+            encoder = encoders.load(args.encoder, args.encoder_weights, **({"grid": 4, "dim": 64}
+                                                                          if args.encoder != encoders.CONV else {}))
+            stats = (np.zeros(21, np.float32), np.ones(21, np.float32))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -34,9 +49,13 @@ def cmd_eval_closed_loop(args) -> int:
         methods.append(by_name[kind])
         params.append(None)
     loop = LoopConfig(replan_every=args.replan_every, goal_radius=args.goal_radius)
-    pcfg = planner_for(models[0].model_cfg, args.candidates, args.iterations)
-    notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models)}",
-             f"encoder: {models[0].encoder.spec.name}; dataset {models[0].dataset}"]
+    if models:
+        pcfg = planner_for(models[0].model_cfg, args.candidates, args.iterations)
+    else:
+        pcfg = plan.PlannerConfig(num_candidates=args.candidates, iterations=args.iterations)
+    notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
+             f"encoder: {encoder.spec.name}" + (f"; dataset {models[0].dataset}" if models else
+                                                 f" ({encoder.spec.weights or 'training-free'})")]
     results = evaluate_routes(methods, tuple(params), encoder, stats,
                               routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
@@ -45,6 +64,54 @@ def cmd_eval_closed_loop(args) -> int:
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
+    return 0
+
+
+def cmd_bench_goal_signal(args) -> int:
+    from feelwm_jax import plan
+    from feelwm_jax.eval.goal_signal import GoalSignalConfig, bench_goal_signal
+    from feelwm_jax.sim.env import EnvConfig
+
+    cfg = GoalSignalConfig.from_planner(plan.PlannerConfig(), point_spacing_m=args.point_spacing,
+                                        perturbations=args.perturbations, seed=args.seed)
+    result = bench_goal_signal(args.encoders, tuple(args.grids), args.dim, tuple(args.objectives), tuple(args.route),
+                               cfg, eval_seed=args.terrain_seed, fit_seeds=tuple(args.fit_seeds),
+                               conv_weights=args.conv_weights, dinov2_weights=args.dinov2_weights,
+                               env_cfg=EnvConfig(camera_mount=args.camera_mount),
+                               log=lambda m: print(m, file=sys.stderr, flush=True))
+    text = json.dumps(result, indent=None if args.json else 2)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+def cmd_fit_encoder(args) -> int:
+    from feelwm_jax.encoders import conv
+    from feelwm_jax.eval.goal_signal import train_conv_encoder
+
+    if args.steps < 1 or args.repeats < 1 or not args.seeds:
+        print("error: --steps and --repeats must be >= 1 and --seeds non-empty", file=sys.stderr)
+        return 2
+    if 0 in args.seeds:
+        print("warning: terrain seed 0 is the one the goal-signal benchmark and the closed loop use; an encoder "
+              "trained on it is judged on its own training world", file=sys.stderr)
+    from feelwm_jax import encoders
+    from feelwm_jax.sim.env import EnvConfig
+
+    size = EnvConfig().camera_size[0]
+    convs = round(math.log2(size / args.grid)) if args.grid > 0 else 0
+    try:
+        hidden = (16, 32, 64, 64)[: max(convs - 1, 0)]
+        ccfg = conv.ConvConfig(image_size=size, grid=args.grid, dim=args.dim, channels=hidden)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
+    out = args.out or encoders.default_conv_weights()
+    summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg)
+    print(json.dumps(summary))
     return 0
 
 
@@ -65,7 +132,8 @@ def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> Non
     p.add_argument("--iterations", type=int, default=iterations, help="CEM iterations (paper: 2)")
     p.add_argument("--replan-every", type=int, default=4, help="control steps between replans (paper: 4)")
     p.add_argument("--goal-radius", type=float, default=1.0, help="m: advance to the next goal within this")
-    p.add_argument("--goal-spacing", type=float, default=3.0, help="m of reference traversal between goal images")
+    p.add_argument("--goal-spacing", type=float, default=GOAL_SPACING_M,
+                   help="m of reference traversal between goal images")
     p.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
     p.add_argument("--time-limit", type=float, default=None, help="s: override the routes' time limits")
     p.add_argument("--until-goal", type=int, default=None, help="drive each route only up to this route goal "
@@ -77,13 +145,55 @@ def register(sub) -> None:
     e = sub.add_parser("eval", help="evaluations")
     esub = e.add_subparsers(dest="eval", required=True)
     c = esub.add_parser("closed-loop", help="closed-loop navigation on the sim routes with image goals")
-    c.add_argument("--ckpt", nargs="+", required=True, help="checkpoint folders or training run folders")
+    c.add_argument("--ckpt", nargs="*", default=[], help="checkpoint folders or training run folders (none: only the "
+                   "model-free methods of --controllers)")
+    c.add_argument("--encoder", default="patch_conv", help="with no --ckpt: the encoder of the goal images")
+    c.add_argument("--encoder-weights", default=None, help="with no --ckpt: its weights file, if it needs one")
     c.add_argument("--dataset", default=None, help="the dataset the checkpoints were trained on (default: the one "
                    "recorded in the checkpoint)")
     c.add_argument("--route", nargs="+", default=["forest"], help="park, forest, hill")
     c.add_argument("--lambda-fail", type=float, nargs="+", default=[1.0], help="risk weight(s) of the score")
-    c.add_argument("--controllers", nargs="*", default=["reference", "straight"], choices=["reference", "straight"],
-                   help="reference controllers to run alongside (none: --controllers)")
+    c.add_argument("--controllers", nargs="*", default=["reference", "straight", "oracle"],
+                   choices=["reference", "straight", "oracle"],
+                   help="model-free methods to run alongside (none: --controllers)")
     c.add_argument("--out", required=True, help="report folder (report.md, metrics.json, figures, video)")
     add_protocol_args(c, candidates=64, iterations=2, episodes=10)
     c.set_defaults(func=cmd_eval_closed_loop)
+
+
+def register_bench(bench_sub) -> None:
+    """``feelwm bench goal-signal``."""
+    b = bench_sub.add_parser("goal-signal", help="does the planner's goal similarity on TRUE views pick the "
+                             "candidate nearest the goal? (no model)")
+    b.add_argument("--encoders", nargs="+", default=["patch_conv", "patch_dct", "patch_pool", "patch_randproj",
+                                                     "patch_pca", "patch_pca_white"])
+    b.add_argument("--grids", type=int, nargs="+", default=[4, 8], help="patch grids of the training-free ones")
+    b.add_argument("--dim", type=int, default=64, help="token width of the patch encoders")
+    b.add_argument("--objectives", nargs="+", default=["cosine"], choices=["cosine", "neg_l1", "neg_l2"])
+    b.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
+    b.add_argument("--terrain-seed", type=int, default=0, help="the world the encoders are judged on")
+    b.add_argument("--fit-seeds", type=int, nargs="+", default=[1, 2], help="terrain seeds the PCAs are fitted on")
+    b.add_argument("--point-spacing", type=float, default=1.0, help="m between reference points")
+    b.add_argument("--perturbations", type=int, default=2, help="perturbed poses per reference point")
+    b.add_argument("--conv-weights", default=None, help="a trained patch_conv (default: envs/encoders)")
+    b.add_argument("--camera-mount", choices=["gimbal", "fixed"], default="gimbal")
+    b.add_argument("--dinov2-weights", default=None, help="also DINOv2 from this local file (224 px renders: slow)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--out", default=None, help="also write the JSON here")
+    b.add_argument("--json", action="store_true", help="one-line JSON")
+    b.set_defaults(func=cmd_bench_goal_signal)
+
+
+def register_fit_encoder(sub) -> None:
+    """``feelwm fit-encoder``."""
+    f = sub.add_parser("fit-encoder", help="train the patch_conv encoder on rendered views of other terrain seeds")
+    f.add_argument("--out", default=None, help="safetensors file (default: envs/encoders/patch_conv.safetensors)")
+    f.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="terrain seeds to render views on")
+    f.add_argument("--repeats", type=int, default=3, help="passes over each route per seed")
+    f.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
+    f.add_argument("--steps", type=int, default=3000)
+    f.add_argument("--batch-size", type=int, default=16, help="ranking groups per step")
+    f.add_argument("--grid", type=int, default=4)
+    f.add_argument("--dim", type=int, default=64)
+    f.add_argument("--seed", type=int, default=0)
+    f.set_defaults(func=cmd_fit_encoder)

@@ -5,16 +5,21 @@ The B worlds are split between *methods* that share one physics batch (physics c
 100 worlds on this CPU, so comparing six controllers in one batch costs about what one does):
 
 * ``model``: a world model plans with the CEM (its own parameters, variant flags and ``lambda_fail``);
+* ``oracle``: the same CEM, goals, goal advance and controller, but every candidate is scored on the true
+  view at its kinematic endpoint (its pose changes composed from the robot's privileged pose, the robot
+  placed resting there and rendered; no physics on the way, so it is terrain-blind like a visual-only
+  model): the ceiling of goal-image following with the loop's encoder;
 * ``reference``: the privileged reference-line follower (pure pursuit along the route's safe line);
-* ``straight``: pure pursuit along the straight lines between the route's goal points (the route file's
-  ``goals``; what ignoring terrain gives: these lines cross the hazards the reference line avoids).
+* ``straight``: pure pursuit of the current goal image's recorded position at the planner's top speed,
+  with the same goal advance (a terrain-blind tracker of the goal images: it cuts the reference line's
+  bends between goals and takes every hazard near them at full speed).
 
 Every control step: worlds whose episode ended start over (with a fresh context and the first goal); at
 every ``replan_every``-th step each model method plans for its worlds (one ``lax.cond`` on the shared step
 counter); a model world executes the current step of its plan (the plan's first steps last one control
 period each), the reference controllers act from the privileged pose; the new frame is rendered, encoded
 and pushed into the context; the goal advances when the privileged position is strictly within
-``goal_radius`` of it (``eval.metrics.advance_goal``; one goal per step).
+``goal_radius`` of it or has passed it (``eval.metrics.advance_goal``; one goal per step).
 """
 
 from __future__ import annotations
@@ -32,15 +37,19 @@ from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.sampler import pose_change
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
+from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
-from feelwm_jax.sim.explore import pursue_polyline, reference_action
+from feelwm_jax.sim.explore import reference_action
+from feelwm_jax.sim.views import ViewRenderer
 
-METHOD_KINDS = ("model", "reference", "straight")
+METHOD_KINDS = ("model", "reference", "straight", "oracle")
+PLANNED = ("model", "oracle")  # kinds that execute a CEM plan
 
 
 @dataclass(frozen=True)
 class Method:
-    """One compared controller. ``model_cfg`` and ``lambda_fail`` apply to kind ``model`` only."""
+    """One compared controller. ``model_cfg`` and ``lambda_fail`` apply to kind ``model`` only (the oracle
+    scores goal similarity alone)."""
 
     name: str
     kind: str = "model"
@@ -58,8 +67,10 @@ class Method:
 class LoopConfig:
     replan_every: int = 4  # control steps between replans (paper)
     goal_radius: float = 1.0  # m: privileged-position rule that advances to the next goal (ours)
-    baseline_speed: float = 0.6  # m/s of the two reference controllers
+    pass_corridor: float = 3.0  # m: ... or once the goal is passed within this distance (0: radius only)
+    baseline_speed: float = 0.6  # m/s of the reference-line follower
     lookahead: float = 1.2  # m: the reference-line follower's pursuit point
+    straight_speed: float | None = None  # m/s of straight-to-goal; None: the planner's top speed
 
 
 class LoopState(NamedTuple):
@@ -131,6 +142,14 @@ class ClosedLoop:
                               for m in methods)
         self.video_worlds = tuple(int(w) for w in video_worlds)
         self._rc = self.env.render_context(benv.num_worlds)
+        # The oracle renders every oracle world's candidates in one call (Warp fixes the world count).
+        self._oracle_slice = [sl for m, sl in zip(self.methods, self.slices, strict=True) if m.kind == "oracle"]
+        if len(self._oracle_slice) > 1:
+            raise ValueError("at most one oracle method per loop (they would score the same views)")
+        n_oracle = sum(self.worlds[i] for i, m in enumerate(self.methods) if m.kind == "oracle")
+        self.oracle_views = ViewRenderer(self.env, n_oracle * planner_cfg.num_candidates) if n_oracle else None
+        speed = planner_cfg.rate_high[0] if loop_cfg.straight_speed is None else loop_cfg.straight_speed
+        self.straight_speed = float(speed)
 
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
@@ -178,25 +197,45 @@ class ClosedLoop:
         result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm)
         return result.rates
 
+    def _oracle_rollout(self, poses, actions):
+        """Candidates' true endpoint views as tokens: poses [n, 3], actions [n, K, H, 4] -> Rollout."""
+        n, k = actions.shape[:2]
+        ends = ctl.compose_pose_changes(jnp.repeat(poses[:, None], k, axis=1), actions)  # [n, K, 3]
+        rgb, depth = self.oracle_views.render(ends.reshape(n * k, 3))
+        tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
+        return plan_mod.Rollout(tokens.reshape(n, k, *tokens.shape[1:]), None)
+
+    def _replan_oracle(self, i: int, ls: LoopState, key):
+        sl, n = self.slices[i], self.worlds[i]
+        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        elapsed = self.cfg.replan_every * self.env.cfg.control_dt
+        warm = jax.vmap(lambda r: plan_mod.shift_plan(r, self.pcfg, elapsed))(ls.plan_rates[sl])
+        pose = _pose3(ls.env.obs["pose"][sl])
+        result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg, warm)
+        return result.rates
+
     def _replan(self, params, ls: LoopState, key):
         rates = ls.plan_rates
         keys = jax.random.split(key, len(self.methods))
         for i, m in enumerate(self.methods):
             if m.kind == "model":
                 rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i]))
+            elif m.kind == "oracle":
+                rates = rates.at[self.slices[i]].set(self._replan_oracle(i, ls, keys[i]))
         return rates
 
-    def _controller_actions(self, state: State):
-        """Actions [B, 4] of the reference-line follower and of straight-line pursuit, for every world."""
+    def _controller_actions(self, state: State, goal_index):
+        """Actions [B, 4] of the reference-line follower and of straight-to-goal, for every world."""
         env, cfg = self.env, self.cfg
         ref = jax.vmap(lambda s: reference_action(env, None, s, cfg.baseline_speed, cfg.lookahead)[0])(state)
 
-        def straight(s):
-            route = s.info["route"]
-            return pursue_polyline(env, env.goal_points[route], env.goal_counts[route], s, cfg.baseline_speed,
-                                   cfg.lookahead)
+        def straight(s, target):
+            pose = s.obs["pose"]
+            v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(self.straight_speed), env.cfg.control)
+            return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
-        return ref, jax.vmap(straight)(state)
+        targets = self.goal_xy[jnp.arange(self.benv.num_worlds), goal_index]
+        return ref, jax.vmap(straight)(state, targets)
 
     def step(self, params, ls: LoopState):
         """One control step for all worlds (the scan body; also callable on its own)."""
@@ -213,22 +252,24 @@ class ClosedLoop:
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
         k = ls.step % self.cfg.replan_every
-        if any(m.kind == "model" for m in self.methods):
+        if any(m.kind in PLANNED for m in self.methods):
             rates = jax.lax.cond(k == 0, lambda: self._replan(params, ls, k_plan), lambda: ls.plan_rates)
         else:
             rates = ls.plan_rates
         rates = jnp.where(new_ep[:, None, None] & (k != 0), ls.plan_rates, rates)
         planned = plan_mod.to_actions(rates, self.pcfg)[:, k]
         action = planned
-        if any(m.kind != "model" for m in self.methods):  # static: no controller work for model-only batches
-            ref, straight = self._controller_actions(state)
+        if any(m.kind not in PLANNED for m in self.methods):  # static: no controller work for planner batches
+            ref, straight = self._controller_actions(state, ls.goal_index)
             kid = self.kind_id[:, None]
-            action = jnp.where(kid == 0, planned, jnp.where(kid == 1, ref, straight))
+            reference, straight_id = METHOD_KINDS.index("reference"), METHOD_KINDS.index("straight")
+            action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
         state = jax.vmap(env.step)(state, action)
         tokens, proprio, rgb = self.observe(state)
         push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
         pose3 = _pose3(state.obs["pose"])
-        goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius))(
+        goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
+                                                                self.cfg.pass_corridor))(
             ls.goal_index, pose3[:, :2], self.goal_xy, self.n_goals)
         ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, pose3),
                        goal_index, rates, ls.step + 1, key)

@@ -183,7 +183,8 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
             "time_limit_s": route.time_limit_s,
             "goals": {"count": g, "spacing_m": goals.spacing_m,
                       "rule": f"next goal when the privileged position is within {loop_cfg.goal_radius:g} m "
-                              "of the current goal's recorded position (one per control step)"}}
+                              "of the current goal's recorded position, or past it (beyond its cross-line) within "
+                              f"{loop_cfg.pass_corridor:g} m of it (one per control step)"}}
     scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads  # noqa: E731 - has a risk term
     mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if scored(m) else None,
               "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]

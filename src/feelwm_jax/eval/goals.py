@@ -25,6 +25,11 @@ from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
 
+# Goal images every 5 m of the reference traversal: at this spacing the straight lines between goal
+# positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
+# lie (benchmarks/README.md, closed loop); at 3 m they stayed within ~0.8 m of it.
+GOAL_SPACING_M = 5.0
+
 
 @dataclass
 class GoalSet:
@@ -39,6 +44,7 @@ class GoalSet:
     spacing_m: float
     traversal_xy: np.ndarray  # [T, 2] the whole reference traversal
     traversal_s: float  # its duration
+    fingerprint: str = ""  # what the frames depend on (``world_fingerprint``): a stale cache is re-recorded
 
     def tokens(self, encoder) -> np.ndarray:
         """Encoded goal frames [G, N, E]."""
@@ -51,7 +57,7 @@ class GoalSet:
         tmp = path.with_name(path.name + ".partial.npz")
         np.savez_compressed(tmp, route=self.route, xy=self.xy, yaw=self.yaw, rgb=self.rgb, depth=self.depth,
                             arc_m=self.arc_m, spacing_m=self.spacing_m, traversal_xy=self.traversal_xy,
-                            traversal_s=self.traversal_s)
+                            traversal_s=self.traversal_s, fingerprint=self.fingerprint)
         tmp.replace(path)
         return path
 
@@ -59,7 +65,24 @@ class GoalSet:
     def load(cls, path) -> GoalSet:
         with np.load(path) as z:
             return cls(str(z["route"]), z["xy"], z["yaw"], z["rgb"], z["depth"], z["arc_m"], float(z["spacing_m"]),
-                       z["traversal_xy"], float(z["traversal_s"]))
+                       z["traversal_xy"], float(z["traversal_s"]), str(z["fingerprint"]) if "fingerprint" in z else "")
+
+
+def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float) -> str:
+    """SHA-256 of everything a route's goal frames depend on: the world spec, the route, the robot model,
+    the env settings (terrain seed, camera, control) and the recording's spacing and speed."""
+    import hashlib
+    import json
+
+    from feelwm_jax.paths import envs_dir
+    from feelwm_jax.sim.terrain import load_world_spec
+
+    spec, _ = load_world_spec(env_cfg.world)
+    robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
+    payload = json.dumps({"world": spec, "goals": route.goals, "reference": route.reference,
+                          "env": dataclasses.asdict(env_cfg), "spacing_m": spacing_m, "speed": speed},
+                         sort_keys=True, default=str).encode()
+    return hashlib.sha256(payload + robot).hexdigest()
 
 
 def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -74,7 +97,7 @@ def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
     return np.concatenate([idx, [len(xy) - 1]]).astype(np.int64)
 
 
-def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: EnvConfig | None = None,
+def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, env_cfg: EnvConfig | None = None,
                  chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
     """Drive every route's reference line once (one world per route) and keep its goal frames."""
     from feelwm_jax.sim.explore import make_drive_chunk, reference_action
@@ -132,23 +155,33 @@ def record_goals(routes, spacing_m: float = 3.0, speed: float = 0.6, env_cfg: En
         out_sets[name] = GoalSet(name, xy[idx].astype(np.float32), cat["pose"][idx, w, 5].astype(np.float32),
                                  cat["rgb"][idx, w], cat["depth"][idx, w].astype(np.float32),
                                  arc[idx].astype(np.float32), float(spacing_m), xy.astype(np.float32),
-                                 float(end[w] * cfg.control_dt))
+                                 float(end[w] * cfg.control_dt),
+                                 world_fingerprint(rs[w], env_cfg or EnvConfig(), spacing_m, speed))
         log(f"[goals] {name}: {len(idx)} goals every {spacing_m:g} m over {arc[-1]:.1f} m driven "
             f"in {end[w] * cfg.control_dt:.1f} s")
     return out_sets
 
 
-def load_or_record_goals(cache_dir, routes, spacing_m: float = 3.0, speed: float = 0.6,
+def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6,
                          env_cfg: EnvConfig | None = None, log=say) -> dict[str, GoalSet]:
-    """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones.
-    ``routes``: names or Route objects (e.g. ``routes.section``s); the result is keyed by route name."""
+    """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones
+    and those recorded in another world (``world_fingerprint``). ``routes``: names or Route objects (e.g.
+    ``routes.section``s); the result is keyed by route name."""
     from feelwm_jax.sim.routes import as_route
 
     by_name = {r.name: r for r in (as_route(x) for x in routes)}
     routes = list(by_name)
     cache_dir = Path(cache_dir)
     path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"  # noqa: E731
-    have = {r: GoalSet.load(path(r)) for r in routes if path(r).exists()}
+    have = {}
+    for r in routes:
+        if path(r).exists():
+            gs = GoalSet.load(path(r))
+            if gs.fingerprint == world_fingerprint(by_name[r], env_cfg or EnvConfig(), spacing_m, speed):
+                have[r] = gs
+            else:
+                log(f"[goals] {path(r)} was recorded in another world (spec, route, robot or camera changed): "
+                    "recording it again")
     todo = [r for r in routes if r not in have]
     if todo:
         for name, gs in record_goals([by_name[r] for r in todo], spacing_m, speed, env_cfg, log=log).items():

@@ -24,11 +24,14 @@ Aggregation (:func:`aggregate`): rates (success and each failure kind) get a 95 
 continuous means (progress, roughness, yaw vibration, duration, and time to goal over the successful
 episodes) get a 95 % Student-t interval ``mean +- t_{0.975, n-1} * s / sqrt(n)`` (s with ddof 1).
 
-Goal advance (:func:`advance_goal`): at most ONE goal per call. When the privileged (x, y) is strictly
-within ``radius`` of the current goal and that goal is not the last, the index moves to the next goal;
-the last goal is never passed. Called once per control step, a robot that is already inside the next
-goal's radius advances again on the following step (0.1 s later). Works on numpy and on jax arrays
-(inside ``jit``/``vmap``/``lax.scan``).
+Goal advance (:func:`advance_goal`): at most ONE goal per call, and the last goal is never passed. The
+index moves from goal k to k + 1 when the privileged (x, y) is strictly within ``radius`` of goal k, or
+(with ``pass_corridor`` > 0) when the robot has passed goal k: it is beyond the line through goal k
+perpendicular to the route there (the direction from goal k - 1 to goal k + 1) and within
+``pass_corridor`` metres of goal k. The second condition is what keeps a robot that passes a goal to one
+side (outside the radius) from chasing a view that is now behind it. Called once per control step, a
+robot that is already inside the next goal's radius advances again on the following step (0.1 s later).
+Works on numpy and on jax arrays (inside ``jit``/``vmap``/``lax.scan``).
 """
 
 from __future__ import annotations
@@ -192,14 +195,15 @@ def _is_jax(*xs) -> bool:
     return any(isinstance(x, jax.Array) for x in xs)
 
 
-def advance_goal(goal_index, position_xy, goals, n_goals, radius):
+def advance_goal(goal_index, position_xy, goals, n_goals, radius, pass_corridor=0.0):
     """The next goal index: ``goal_index + 1`` when ``position_xy`` is strictly within ``radius`` of
-    ``goals[goal_index]`` and that is not goal ``n_goals - 1``; else unchanged. One goal per call.
+    ``goals[goal_index]``, or has passed it within ``pass_corridor`` (see the module docstring), and that
+    goal is not goal ``n_goals - 1``; else unchanged. One goal per call.
 
     goals: [G, 2], possibly padded past ``n_goals``. numpy inputs give numpy results; any jax input
     (including tracers under jit/vmap) gives a jax result.
     """
-    if _is_jax(goal_index, position_xy, goals, n_goals, radius):
+    if _is_jax(goal_index, position_xy, goals, n_goals, radius, pass_corridor):
         import jax.numpy as xp
     else:
         xp = np
@@ -207,6 +211,11 @@ def advance_goal(goal_index, position_xy, goals, n_goals, radius):
     last = xp.asarray(n_goals) - 1
     idx = xp.clip(xp.asarray(goal_index), 0, last)
     g = goals[idx]
-    d2 = xp.sum((xp.asarray(position_xy) - g) ** 2, axis=-1)
-    inside = d2 < xp.asarray(radius) ** 2
-    return xp.where(inside & (idx < last), idx + 1, idx)
+    rel = xp.asarray(position_xy) - g
+    inside = xp.sum(rel**2, axis=-1) < xp.asarray(radius) ** 2
+    # The route's direction at goal k: from the previous goal (or goal k itself) to the next one.
+    tangent = goals[xp.minimum(idx + 1, last)] - goals[xp.maximum(idx - 1, 0)]
+    tangent = tangent / xp.maximum(xp.sqrt(xp.sum(tangent**2, axis=-1, keepdims=True)), 1e-9)
+    along = xp.sum(rel * tangent, axis=-1)
+    passed = (along > 0) & (xp.sum(rel**2, axis=-1) < xp.asarray(pass_corridor) ** 2)
+    return xp.where((inside | passed) & (idx < last), idx + 1, idx)

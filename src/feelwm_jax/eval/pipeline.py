@@ -1,15 +1,17 @@
 """The closed-loop experiment as steps a script or the demo chains: train (or reuse) the three model
 variants on a dataset, record goal images, run every compared method on each route, write the report.
 
-Compared methods (the paper's Table 2 plus our ablation and two controllers that need no model):
+Compared methods (the paper's Table 2 plus our ablation and three methods that need no model):
 
 * ``Visual-only WM`` -- goal similarity alone (it has no failure-risk head);
 * ``Feel-WM w/o prop.`` -- risk and proprio heads, no proprio input, lambda_fail = 1;
 * ``Feel-WM`` -- lambda_fail = 1;
 * ``Feel-WM (lambda_fail=0)`` -- the same Feel-WM checkpoint scoring goal similarity alone;
 * ``Reference follower`` -- privileged pure pursuit along the route's safe line (an upper bound);
-* ``Straight to goal`` -- pure pursuit along the straight lines between the route's goal points (what
-  ignoring terrain gives: those lines cross the hazards that the reference line detours around).
+* ``Straight to goal`` -- pure pursuit of the current goal image's position at the planner's top speed
+  (a terrain-blind tracker of the same goal images: it cuts the reference line's bends, where hazards lie);
+* ``True-view oracle`` -- the CEM scoring each candidate on the true view at its kinematic endpoint: the
+  ceiling of goal-image following with the loop's encoder (terrain-blind like a visual-only model).
 """
 
 from __future__ import annotations
@@ -22,10 +24,12 @@ from pathlib import Path
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
+from feelwm_jax.eval.goals import GOAL_SPACING_M
 from feelwm_jax.eval.models import LoadedModel, load_model
 
 VARIANT_ORDER = ("visual", "noprop", "full")
-CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to goal", "straight"))
+CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to goal", "straight"),
+               Method("True-view oracle", "oracle"))
 
 
 def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
@@ -92,7 +96,7 @@ def shared_encoder(models):
 
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
-                    goal_spacing_m: float = 3.0, goals_dir=None, title: str = "Closed-loop navigation",
+                    goal_spacing_m: float = GOAL_SPACING_M, goals_dir=None, title: str = "Closed-loop navigation",
                     notes=(), time_limit_s: float | None = None, log=say):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults."""
     from feelwm_jax.eval.episodes import run_route
