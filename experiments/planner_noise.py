@@ -59,7 +59,8 @@ def main(argv=None) -> int:
                         cfg, chunk_steps=40, video_episode=None)
         agg = res.aggregate["True-view oracle"]
         row = {"tau_s": tau, "success": agg["success"]["mean"], "progress": agg["progress"]["mean"],
-               "yaw_vibration": agg["yaw_vibration"]["mean"], "time_to_goal": agg["time_to_goal"]["mean"],
+               "yaw_vibration": agg["yaw_vibration"]["mean"],
+               "time_to_goal": None if np.isnan(agg["time_to_goal"]["mean"]) else agg["time_to_goal"]["mean"],
                "ends": [t.end for t in res.traces], "time_limit_s": route.time_limit_s,
                "wall_s": round(time.time() - t0, 1)}
         rows.append(row)
