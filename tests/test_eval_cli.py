@@ -13,9 +13,10 @@ from feelwm_jax import checkpoint, cli, train
 from feelwm_jax.config import get_preset
 from feelwm_jax.data.dataset import SCHEMA_VERSION
 from feelwm_jax.eval.episodes import start_poses
-from feelwm_jax.eval.goals import GoalSet
+from feelwm_jax.eval.goals import GOAL_SPACING_M, GoalSet, world_fingerprint
 from feelwm_jax.eval.metrics import CONTINUOUS_METRICS, RATE_METRICS
 from feelwm_jax.eval.models import load_model, resolve_checkpoint
+from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import load_route
 
 STEPS = 20  # one compiled chunk; the time limit ends the episodes before it
@@ -48,8 +49,9 @@ def evaluated(tmp_path_factory):
     goals = GoalSet("park", np.asarray(route.goals, np.float32), np.zeros(len(route.goals), np.float32),
                     rng.integers(0, 255, (len(route.goals), 64, 64, 3), dtype=np.uint8),
                     np.full((len(route.goals), 64, 64), 5.0, np.float32), np.arange(len(route.goals), dtype=np.float32),
-                    3.0, np.asarray(route.reference, np.float32), 40.0)
-    goals.save(tmp / "goals" / "goals_park_3m.npz")
+                    GOAL_SPACING_M, np.asarray(route.reference, np.float32), 40.0,
+                    world_fingerprint(route, EnvConfig(), GOAL_SPACING_M, 0.6))
+    goals.save(tmp / "goals" / f"goals_park_{GOAL_SPACING_M:g}m.npz")  # the cache the CLI reads: no recording
     out = tmp / "report"
     rc = cli.main(["eval", "closed-loop", "--ckpt", str(run), "--route", "park", "--episodes", "2",
                    "--candidates", "8", "--iterations", "1", "--lambda-fail", "1", "0", "--time-limit", "0.6",
@@ -85,10 +87,10 @@ def test_every_method_and_metric_is_reported(evaluated):
     data = json.loads((out / "metrics.json").read_text())
     (r,) = data["routes"]
     names = [m["name"] for m in r["methods"]]
-    assert len(names) == 4 and names[-2:] == ["Reference follower", "Straight to goal"]
+    assert names[2:] == ["Reference follower", "Straight to goal", "True-view oracle"]  # the default controllers
     assert [m["lambda_fail"] for m in r["methods"][:2]] == [1.0, 0.0]
     eps = r["per_episode"]
-    assert len(eps) == 8  # 4 methods x 2 episodes
+    assert len(eps) == 10  # 5 methods x 2 episodes
     for e in eps:
         for k in (*RATE_METRICS, *CONTINUOUS_METRICS, "time_to_goal"):
             assert k in e

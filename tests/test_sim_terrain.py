@@ -133,7 +133,14 @@ def test_route_section_ends_at_a_goal_with_a_scaled_time_limit():
     forest = R.load_route("forest")
     cut = R.section(forest, 1)
     assert cut.name == "forest-to-goal1" and cut.goals == forest.goals[:2]
-    assert cut.reference[-1] == forest.goals[1] and cut.reference == forest.reference[: len(cut.reference)]
+    # The reference line up to its last vertex before the goal, then the goal itself (with rounded corners
+    # the goal lies between two vertices of the line).
+    assert cut.reference[-1] == forest.goals[1]
+    assert cut.reference[:-1] == forest.reference[: len(cut.reference) - 1]
+    a, b = np.asarray(cut.reference[-2]), np.asarray(forest.reference[len(cut.reference) - 1])
+    goal = np.asarray(forest.goals[1])
+    (ux, uy), (vx, vy) = b - a, goal - a
+    assert abs(ux * vy - uy * vx) < 1e-6 * np.hypot(ux, uy) and np.dot(goal - a, b - goal) >= 0  # on the segment
     assert 15 < cut.length < forest.length
     assert cut.time_limit_s == np.ceil(forest.time_limit_s * cut.length / forest.length)
     for bad in (0, len(forest.goals)):
