@@ -30,9 +30,13 @@ def cmd_eval_closed_loop(args) -> int:
         if models:
             encoder, stats = shared_encoder(models)
         else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
-            encoder = encoders.load(args.encoder, args.encoder_weights, **({"grid": 4, "dim": 64}
-                                                                          if args.encoder != encoders.CONV else {}))
-            stats = (np.zeros(21, np.float32), np.ones(21, np.float32))
+            from feelwm_jax.encoders.benchmark import PRESET_SIZES
+            from feelwm_jax.sim.env import PROPRIO_CHANNELS
+
+            grid, dim = PRESET_SIZES["cpu"]
+            encoder = encoders.load(args.encoder, args.encoder_weights,
+                                    **({"grid": grid, "dim": dim} if args.encoder != encoders.CONV else {}))
+            stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

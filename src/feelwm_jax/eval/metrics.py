@@ -212,10 +212,11 @@ def advance_goal(goal_index, position_xy, goals, n_goals, radius, pass_corridor=
     idx = xp.clip(xp.asarray(goal_index), 0, last)
     g = goals[idx]
     rel = xp.asarray(position_xy) - g
-    inside = xp.sum(rel**2, axis=-1) < xp.asarray(radius) ** 2
+    d2 = xp.sum(rel**2, axis=-1)
+    inside = d2 < xp.asarray(radius) ** 2
     # The route's direction at goal k: from the previous goal (or goal k itself) to the next one.
     tangent = goals[xp.minimum(idx + 1, last)] - goals[xp.maximum(idx - 1, 0)]
     tangent = tangent / xp.maximum(xp.sqrt(xp.sum(tangent**2, axis=-1, keepdims=True)), 1e-9)
     along = xp.sum(rel * tangent, axis=-1)
-    passed = (along > 0) & (xp.sum(rel**2, axis=-1) < xp.asarray(pass_corridor) ** 2)
+    passed = (along > 0) & (d2 < xp.asarray(pass_corridor) ** 2)
     return xp.where((inside | passed) & (idx < last), idx + 1, idx)

@@ -196,20 +196,22 @@ class RoughTerrainEnv:
 
     # -------------------------------------------------------------------------------------- reset / step
 
-    def reset(self, key) -> State:
-        """A fresh episode for one world (vmap over keys for a batch)."""
+    def reset(self, key, placed: bool = True) -> State:
+        """A fresh episode for one world (vmap over keys for a batch). ``placed=False`` skips the kinematics
+        (``place``), for a caller that places the data itself."""
         key, k_route, k_pose = jax.random.split(key, 3)
         route = jax.random.choice(k_route, self._start_routes)
         xy, heading = self._start_pose(k_pose, route)
-        return self.reset_at(key, jnp.stack([xy[0], xy[1], heading]), route)
+        return self.reset_at(key, jnp.stack([xy[0], xy[1], heading]), route, placed)
 
-    def reset_at(self, key, pose, route=0) -> State:
+    def reset_at(self, key, pose, route=0, placed: bool = True) -> State:
         """A fresh episode starting at a given (x, y, yaw) on the ground; ``route`` indexes route_names."""
         xy, heading = pose[:2], pose[2]
         route = jnp.asarray(route, jnp.int32)
         qpos = self.resting_qpos(xy[0], xy[1], heading)
         data = self._template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv), ctrl=jnp.zeros(self.mj_model.nu))
-        data = self.place(data)
+        if placed:
+            data = self.place(data)
         zero = jnp.zeros((), jnp.float32)
         s0, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], xy)
         obs = {
@@ -257,7 +259,7 @@ class RoughTerrainEnv:
         ``step`` does this first; a policy that must see the new episode's first state calls it before acting
         (a no-op for worlds that are not done)."""
         key, sub = jax.random.split(state.info["key"])
-        fresh = self.reset(sub)
+        fresh = self.reset(sub, placed=False)  # placed once below, after the selection
         fresh.info["key"] = key
         fresh.info["episode"] = state.info["episode"] + 1
         keep = {k: state.metrics[k] for k in state.metrics if k != "distance"}
