@@ -46,9 +46,14 @@ def loop_run():
     return loop, params, ls0, ls, jax.device_get(log), route
 
 
-def test_compiled_loop_equals_stepping_its_parts(loop_run):
+@pytest.fixture(scope="module")
+def step_fn(loop_run):
+    return jax.jit(loop_run[0].step)
+
+
+def test_compiled_loop_equals_stepping_its_parts(loop_run, step_fn):
     loop, params, ls0, ls, log, _ = loop_run
-    step = jax.jit(loop.step)
+    step = step_fn
     s = ls0
     for i in range(STEPS):
         s, one = step(params, s)
@@ -72,6 +77,26 @@ def test_actions_follow_the_plan_between_replans(loop_run):
         np.testing.assert_allclose(actions[i], expect, atol=1e-6)
     moved = np.linalg.norm(log["pose"][-1, m, :2] - log["pose"][0, m, :2], axis=-1)
     assert np.all(moved < 1.0)  # at most 1 m/s for 0.6 s
+
+
+def test_world_restarted_mid_cycle_executes_a_fresh_plan(loop_run, step_fn):
+    """A world whose episode ends between two replans starts the next episode on a plan of its own (from
+    the action prior), executed from its first step; the other worlds keep theirs."""
+    loop, params, _, ls, _, _ = loop_run
+    k = int(ls.step) % loop.cfg.replan_every
+    assert k != 0  # mid-cycle
+    restarted, kept, oracle = 0, 1, WORLDS[0] + 2
+    env = dataclasses.replace(ls.env, done=ls.env.done.at[jnp.asarray([restarted, oracle])].set(True))
+    _, one = step_fn(params, ls._replace(env=env))
+    rates, actions = np.asarray(one["plan_rates"]), np.asarray(one["action"])
+    assert float(one["time"][restarted]) < 0.15  # the world did restart (one step into its new episode)
+    for w in (restarted, oracle):
+        assert not np.allclose(rates[w], np.asarray(ls.plan_rates[w])), w
+        np.testing.assert_allclose(actions[w], np.asarray(plan.to_actions(jnp.asarray(rates[w]), loop.pcfg))[0],
+                                   atol=1e-6)
+    np.testing.assert_array_equal(rates[kept], np.asarray(ls.plan_rates[kept]))
+    np.testing.assert_allclose(actions[kept], np.asarray(plan.to_actions(jnp.asarray(rates[kept]), loop.pcfg))[k],
+                               atol=1e-6)
 
 
 def _pursuit_action(line, pose, lookahead, speed, cfg):

@@ -147,19 +147,19 @@ def score(final_tokens, risk, goal_tokens, lambda_fail, objective: str = "cosine
     return s, s_goal, jnp.zeros_like(s_goal) if r_fail is None else r_fail
 
 
-def shift_plan(rates: jax.Array, cfg: PlannerConfig, elapsed_s: float) -> jax.Array:
+def shift_plan(rates: jax.Array, cfg: PlannerConfig, elapsed_s) -> jax.Array:
     """Warm start: the previous plan's rates [H, 3] moved ``elapsed_s`` seconds forward in time.
 
     Each new step takes the old rate at its (shifted) midpoint; beyond the old horizon the
-    action prior fills in.
+    action prior fills in. ``elapsed_s`` may be traced (a per-world plan age inside the closed loop).
     """
-    durations = np.asarray(cfg.step_durations_s)
-    ends = np.cumsum(durations)
+    durations = jnp.asarray(cfg.step_durations_s, jnp.float32)
+    ends = jnp.cumsum(durations)
     mids = ends - durations / 2 + elapsed_s
-    idx = np.searchsorted(ends, mids, side="right")
+    idx = jnp.searchsorted(ends, mids, side="right")
     prior = jnp.broadcast_to(jnp.asarray(cfg.prior_mean, rates.dtype), rates.shape)
-    inside = jnp.asarray(idx < len(durations))[:, None]
-    return jnp.where(inside, rates[np.minimum(idx, len(durations) - 1)], prior)
+    inside = (idx < len(cfg.step_durations_s))[:, None]
+    return jnp.where(inside, rates[jnp.minimum(idx, len(cfg.step_durations_s) - 1)], prior)
 
 
 def to_actions(rates: jax.Array, cfg: PlannerConfig) -> jax.Array:

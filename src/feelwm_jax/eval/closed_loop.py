@@ -80,6 +80,7 @@ class LoopState(NamedTuple):
     poses: jax.Array  # [B, T, 3] (x, y, yaw) of those frames (for the past actions)
     goal_index: jax.Array  # [B]
     plan_rates: jax.Array  # [B, H, 3] the current plan (warm start of the next)
+    plan_step: jax.Array  # [B] control steps since that world's plan was made (the plan step it executes)
     step: jax.Array  # [] control steps since the loop started
     key: jax.Array
 
@@ -178,9 +179,9 @@ class ClosedLoop:
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
         return LoopState(env_state, ctx_t, ctx_p, ctx_pose, jnp.zeros(b, jnp.int32), rates,
-                         jnp.zeros((), jnp.int32), key)
+                         jnp.zeros(b, jnp.int32), jnp.zeros((), jnp.int32), key)
 
-    def _replan_method(self, i: int, params, ls: LoopState, key):
+    def _replan_method(self, i: int, params, ls: LoopState, key, warm):
         """New plan rates [n, H, 3] for method i's worlds."""
         m, sl = self.methods[i], self.slices[i]
         mcfg = m.model_cfg
@@ -192,9 +193,7 @@ class ClosedLoop:
                        in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
         n = self.worlds[i]
         goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
-        elapsed = self.cfg.replan_every * self.env.cfg.control_dt
-        warm = jax.vmap(lambda r: plan_mod.shift_plan(r, self.pcfg, elapsed))(ls.plan_rates[sl])
-        result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm)
+        result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm[sl])
         return result.rates
 
     def _oracle_rollout(self, poses, actions):
@@ -205,23 +204,28 @@ class ClosedLoop:
         tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
         return plan_mod.Rollout(tokens.reshape(n, k, *tokens.shape[1:]), None)
 
-    def _replan_oracle(self, i: int, ls: LoopState, key):
+    def _replan_oracle(self, i: int, ls: LoopState, key, warm):
         sl, n = self.slices[i], self.worlds[i]
         goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
-        elapsed = self.cfg.replan_every * self.env.cfg.control_dt
-        warm = jax.vmap(lambda r: plan_mod.shift_plan(r, self.pcfg, elapsed))(ls.plan_rates[sl])
         pose = _pose3(ls.env.obs["pose"][sl])
-        result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg, warm)
+        result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg,
+                                     warm[sl])
         return result.rates
 
-    def _replan(self, params, ls: LoopState, key):
+    def _replan(self, params, ls: LoopState, key, new_ep):
+        """Fresh plans [B, H, 3] for every planned world. Warm start: each world's current plan shifted by its
+        age; a world whose episode starts now starts from the action prior (its old plan is another episode's)."""
+        dt = self.env.cfg.control_dt
+        shifted = jax.vmap(lambda r, age: plan_mod.shift_plan(r, self.pcfg, age * dt))(ls.plan_rates, ls.plan_step)
+        prior = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, shifted.dtype), shifted.shape)
+        warm = jnp.where(new_ep[:, None, None], prior, shifted)
         rates = ls.plan_rates
         keys = jax.random.split(key, len(self.methods))
         for i, m in enumerate(self.methods):
             if m.kind == "model":
-                rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i]))
+                rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i], warm))
             elif m.kind == "oracle":
-                rates = rates.at[self.slices[i]].set(self._replan_oracle(i, ls, keys[i]))
+                rates = rates.at[self.slices[i]].set(self._replan_oracle(i, ls, keys[i], warm))
         return rates
 
     def _controller_actions(self, state: State, goal_index):
@@ -251,13 +255,19 @@ class ClosedLoop:
         sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
+        # Every world replans every replan_every steps; a world restarted between two replans gets its own
+        # plan at once (the whole batch is replanned and only it takes the result; restarts are rare) and
+        # executes it from its first step until the next common replan.
         k = ls.step % self.cfg.replan_every
+        take = (k == 0) | new_ep
         if any(m.kind in PLANNED for m in self.methods):
-            rates = jax.lax.cond(k == 0, lambda: self._replan(params, ls, k_plan), lambda: ls.plan_rates)
+            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, k_plan, new_ep),
+                                 lambda: ls.plan_rates)
         else:
-            rates = ls.plan_rates
-        rates = jnp.where(new_ep[:, None, None] & (k != 0), ls.plan_rates, rates)
-        planned = plan_mod.to_actions(rates, self.pcfg)[:, k]
+            fresh = ls.plan_rates
+        rates = jnp.where(take[:, None, None], fresh, ls.plan_rates)
+        plan_step = jnp.where(take, 0, ls.plan_step)
+        planned = plan_mod.to_actions(rates, self.pcfg)[jnp.arange(self.benv.num_worlds), plan_step]
         action = planned
         if any(m.kind not in PLANNED for m in self.methods):  # static: no controller work for planner batches
             ref, straight = self._controller_actions(state, ls.goal_index)
@@ -272,7 +282,7 @@ class ClosedLoop:
                                                                 self.cfg.pass_corridor))(
             ls.goal_index, pose3[:, :2], self.goal_xy, self.n_goals)
         ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, pose3),
-                       goal_index, rates, ls.step + 1, key)
+                       goal_index, rates, plan_step + 1, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
                "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, 2], "episode": state.info["episode"],
