@@ -78,6 +78,29 @@ def test_synthetic_checkpoints_are_refused(tmp_path):
         load_model(tmp_path / "nothing")
 
 
+def test_models_with_other_encoders_or_stats_are_not_evaluated_together(tmp_path):
+    """The loop shares one encoder and one proprio standardization: checkpoints whose datasets differ in
+    either are refused, even when the encoder descriptions agree (only the parameters differ)."""
+    import dataclasses
+
+    from feelwm_jax.eval.pipeline import shared_encoder
+
+    for name in ("a", "b", "c"):
+        (tmp_path / name).mkdir()
+    a, b = load_model(_tiny_run(tmp_path / "a", 0.5)[0]), load_model(_tiny_run(tmp_path / "b", 0.5)[0])
+    encoder, stats = shared_encoder({"visual": a, "full": b})
+    assert encoder is a.encoder and stats is a.proprio_stats
+    other_stats = load_model(_tiny_run(tmp_path / "c", 0.7)[0])
+    with pytest.raises(ValueError, match="proprio statistics"):
+        shared_encoder([a, other_stats])
+    perturbed = jax.tree_util.tree_map(lambda x: x * 1.01, a.encoder.params)
+    assert jax.tree_util.tree_leaves(perturbed), "the encoder has parameters to perturb"
+    other_encoder = dataclasses.replace(b, encoder=b.encoder._replace(params=perturbed))
+    assert other_encoder.encoder_desc == a.encoder_desc
+    with pytest.raises(ValueError, match="another encoder"):
+        shared_encoder([a, other_encoder])
+
+
 def test_every_method_and_metric_is_reported(evaluated):
     rc, out, _, _ = evaluated
     assert rc == 0

@@ -23,6 +23,8 @@ Names:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -89,6 +91,23 @@ def check_matches(spec: EncoderSpec, model_cfg) -> None:
     if (spec.tokens_per_frame, spec.token_dim) != (model_cfg.num_tokens, model_cfg.token_dim):
         raise ValueError(f"encoder {spec.name} gives {spec.tokens_per_frame} x {spec.token_dim} tokens, the model "
                          f"expects {model_cfg.num_tokens} x {model_cfg.token_dim}")
+
+
+def fingerprint(encoder: Encoder) -> str:
+    """sha256 of what an encoder computes: its spec (without the path its weights came from) and the bytes
+    of every parameter, in tree order. Two encoders with equal fingerprints give the same tokens."""
+    import jax
+
+    h = hashlib.sha256()
+    spec = {k: v for k, v in encoder.spec.to_dict().items() if k != "weights"}
+    h.update(json.dumps(spec, sort_keys=True).encode())
+    leaves, treedef = jax.tree_util.tree_flatten(encoder.params)
+    h.update(str(treedef).encode())
+    for leaf in leaves:
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def _load_dinov2(name: str, weights, image_size: int | None, with_cls: bool, convention, num_heads) -> Encoder:

@@ -21,6 +21,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
@@ -84,14 +86,29 @@ def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
 
 
 def shared_encoder(models):
-    """The one encoder every model (a dict or a list of LoadedModel) was trained with -- they share the
-    loop's camera tokens -- and the first model's proprio stats."""
+    """The one encoder and proprio statistics every model (a dict or a list of LoadedModel) was trained
+    with: the loop encodes each camera frame once for all methods and standardizes proprio once. Models
+    whose encoders differ in any parameter, or whose datasets' proprio statistics differ, are refused
+    (evaluating them together would feed some of them tokens or inputs they were not trained on)."""
+    from feelwm_jax import encoders
+
     models = list(models.values()) if isinstance(models, dict) else list(models)
-    descs = {json.dumps({k: v for k, v in m.encoder_desc.items() if k != "weights"}, sort_keys=True)
-             for m in models}
-    if len(descs) > 1:
-        raise ValueError("the models were trained with different encoders; evaluate them separately")
-    return models[0].encoder, models[0].proprio_stats
+    if not models:
+        raise ValueError("no models given")
+    first = models[0]
+    prints = [encoders.fingerprint(m.encoder) for m in models]
+    for m, fp in zip(models[1:], prints[1:], strict=True):
+        if fp != prints[0]:
+            raise ValueError(f"{m.checkpoint} was trained with another encoder ({m.encoder.spec.name}, dataset "
+                             f"{m.dataset}) than {first.checkpoint} ({first.encoder.spec.name}, dataset "
+                             f"{first.dataset}): the loop shares one encoder; evaluate them separately")
+        same_stats = all(np.array_equal(np.asarray(a), np.asarray(b))
+                         for a, b in zip(m.proprio_stats, first.proprio_stats, strict=True))
+        if not same_stats:
+            raise ValueError(f"{m.checkpoint} was trained with other proprio statistics (dataset {m.dataset}) "
+                             f"than {first.checkpoint} (dataset {first.dataset}): the loop standardizes "
+                             "proprio once for all methods; evaluate them separately")
+    return first.encoder, first.proprio_stats
 
 
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
