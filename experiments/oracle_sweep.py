@@ -1,11 +1,15 @@
-"""The true-view oracle on a route section under different CEM sampling-noise correlation times: does
-smooth (AR(1)) noise along the horizon steer better than the paper's independent per-step noise?
+"""The true-view oracle on a route (or a section of it) under one planner or loop setting at several values:
+which knob closes the gap between the oracle and the reference follower?
 
-    python experiments/planner_noise.py --route park --until-goal 2 --tau 0 2 1000 --episodes 4
+    python experiments/oracle_sweep.py --route park --knob goal_radius --values 1 2 3 --episodes 4
+    python experiments/oracle_sweep.py --route park --until-goal 2 --knob noise_correlation_s --values 0 2 1000
 
-tau = 0 is independent noise (the default); tau = 1000 s is close to constant rates over the horizon.
-Prints one line per tau (success, progress, yaw vibration, time to goal) and writes them as JSON to --out.
-Each tau runs the same paired episodes (same starts, same keys) with the paper's planner (64 x 2).
+``--knob`` names a field of ``plan.PlannerConfig`` (num_candidates, goal_objective, noise_correlation_s,
+prior_mean ...; tuples as comma lists, e.g. ``--values 0.5,0,0 0.8,0,0``) or of ``closed_loop.LoopConfig``
+(goal_radius, pass_corridor, replan_every). Every value runs the same paired episodes (same starts, same
+keys) with the paper's planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw
+vibration, time to goal, how each episode ended) and writes them all to --out, after every value (a crash
+loses nothing already measured).
 """
 
 from __future__ import annotations
@@ -18,12 +22,25 @@ import time
 from pathlib import Path
 
 
+def parse_value(text: str, current):
+    """A command-line value in the type of the field's default (bool, int, float, str or a tuple of floats)."""
+    if isinstance(current, tuple):
+        return tuple(float(v) for v in text.split(","))
+    if isinstance(current, bool):
+        return text.lower() in ("1", "true", "yes")
+    if isinstance(current, int):
+        return int(text)
+    if isinstance(current, float) or current is None:
+        return float(text)
+    return text
+
+
 def main(argv=None) -> int:
     import numpy as np
 
     from feelwm_jax import encoders
     from feelwm_jax import plan as plan_mod
-    from feelwm_jax.eval.closed_loop import Method
+    from feelwm_jax.eval.closed_loop import LoopConfig, Method
     from feelwm_jax.eval.episodes import run_route
     from feelwm_jax.eval.goals import load_or_record_goals
     from feelwm_jax.sim.env import PROPRIO_CHANNELS
@@ -31,16 +48,27 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--route", default="park")
-    p.add_argument("--until-goal", type=int, default=2, help="drive the route only up to this route goal (0: all)")
-    p.add_argument("--tau", type=float, nargs="+", default=[0.0, 2.0, 1000.0], help="noise correlation times (s)")
+    p.add_argument("--until-goal", type=int, default=0, help="drive the route only up to this route goal (0: all)")
+    p.add_argument("--knob", default="noise_correlation_s", help="a PlannerConfig or LoopConfig field")
+    p.add_argument("--values", nargs="+", default=["0"])
     p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--candidates", type=int, default=64)
-    p.add_argument("--iterations", type=int, default=2)
-    p.add_argument("--goals-dir", default="runs/planner_noise/goals")
-    p.add_argument("--out", default="runs/planner_noise/results.json")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--goals-dir", default="runs/oracle_sweep/goals")
+    p.add_argument("--out", default="runs/oracle_sweep/results.json")
     args = p.parse_args(argv)
-    if args.episodes < 1 or any(t < 0 for t in args.tau):
-        print("error: --episodes must be >= 1 and every --tau >= 0", file=sys.stderr)
+    planner0, loop0 = plan_mod.PlannerConfig(), LoopConfig()
+    target = next((c for c in (planner0, loop0) if args.knob in {f.name for f in dataclasses.fields(c)}), None)
+    if target is None:
+        print(f"error: --knob {args.knob!r} is not a field of PlannerConfig or LoopConfig", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print("error: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        values = [parse_value(v, getattr(target, args.knob)) for v in args.values]
+        variants = [dataclasses.replace(target, **{args.knob: v}) for v in values]  # validates every value
+    except ValueError as e:
+        print(f"error: --values for {args.knob}: {e}", file=sys.stderr)
         return 2
 
     route = load_route(args.route)
@@ -50,24 +78,25 @@ def main(argv=None) -> int:
     enc = encoders.load(encoders.DEFAULT_CPU)
     # The oracle uses no proprio input; identity statistics keep the loop's normalisation a no-op.
     stats = (np.zeros(len(PROPRIO_CHANNELS)), np.ones(len(PROPRIO_CHANNELS)))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     rows = []
-    for tau in args.tau:
-        cfg = dataclasses.replace(plan_mod.PlannerConfig(), num_candidates=args.candidates,
-                                  iterations=args.iterations, noise_correlation_s=tau)
+    for value, variant in zip(values, variants, strict=True):
+        planner, loop = (variant, loop0) if target is planner0 else (planner0, variant)
         t0 = time.time()
         res = run_route(route, [Method("True-view oracle", "oracle")], (None,), enc, stats, goals, args.episodes,
-                        cfg, chunk_steps=40, video_episode=None)
+                        planner, loop, seed=args.seed, chunk_steps=40, video_episode=None)
         agg = res.aggregate["True-view oracle"]
-        row = {"tau_s": tau, "success": agg["success"]["mean"], "progress": agg["progress"]["mean"],
-               "yaw_vibration": agg["yaw_vibration"]["mean"],
-               "time_to_goal": None if np.isnan(agg["time_to_goal"]["mean"]) else agg["time_to_goal"]["mean"],
+        ttg = agg["time_to_goal"]["mean"]
+        row = {args.knob: value, "success": agg["success"]["mean"], "progress": agg["progress"]["mean"],
+               "yaw_vibration": agg["yaw_vibration"]["mean"], "time_to_goal": None if np.isnan(ttg) else ttg,
                "ends": [t.end for t in res.traces], "time_limit_s": route.time_limit_s,
                "wall_s": round(time.time() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"route": route.name, "episodes": args.episodes, "rows": rows}, indent=1))
+        out.write_text(json.dumps({"route": route.name, "episodes": args.episodes, "knob": args.knob,
+                                   "planner": "64 x 2 (paper) unless the knob says otherwise", "rows": rows},
+                                  indent=1))
     return 0
 
 
