@@ -62,6 +62,15 @@ def test_a_single_landmark_ahead_picks_the_right_arc(lab_results):
     assert r["heading_sweep"]["within_15deg"] >= 0.9
 
 
+def test_a_single_landmark_ahead_says_how_far_to_drive(lab_results):
+    """With the goal 5 m ahead, the fastest straight arc ends nearest it; the landmark's growing size and
+    shrinking depth must make that arc score best (the featureless scene cannot)."""
+    ap, plain = lab_results["lab_tower"]["approach_choice"], lab_results["lab_plain"]["approach_choice"]
+    assert ap["n"] > 5 and ap["regret_m"] < 0.2 * ap["chance_regret_m"], ap
+    assert ap["speed_error"] < 0.2, ap
+    assert plain["regret_m"] > 0.5 * plain["chance_regret_m"], plain
+
+
 def test_a_featureless_scene_is_at_chance(lab_results):
     arc = lab_results["lab_plain"]["arc_choice"]["3m"]
     assert arc["within_one"] < arc["chance_within_one"] + 0.3
@@ -103,12 +112,20 @@ def test_ranking_groups_and_targets():
         np.concatenate([np.zeros((p - 1, 1, 3)), np.full((1, 1, 3), np.nan)]),
         np.zeros((p, a, 8, 8, 3), np.uint8), np.ones((p, a, 8, 8)), np.zeros((p, 1, 8, 8, 3), np.uint8),
         np.ones((p, 1, 8, 8)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 1, 8, 8, 3), np.uint8),
-        np.ones((1, 1, 8, 8)), np.zeros((1, 8, 8, 3), np.uint8), np.ones((1, 8, 8)))
+        np.ones((1, 1, 8, 8)), np.zeros((1, 8, 8, 3), np.uint8), np.ones((1, 8, 8)),
+        np.random.default_rng(1).normal(size=(p, a + 1, 3)),
+        np.concatenate([np.full((1, 3), np.nan), np.ones((p - 1, 3))]),
+        np.zeros((p, a + 1, 8, 8, 3), np.uint8), np.ones((p, a + 1, 8, 8)), np.zeros((p, 8, 8, 3), np.uint8),
+        np.ones((p, 8, 8)))
     groups = gs.RankingGroups.from_views([views])
     assert len(groups) == p - 1  # the pose without a goal on the line is left out
     np.testing.assert_allclose(groups.distances, np.linalg.norm(views.ends[:2, :, :2], axis=-1), rtol=1e-6)
     cand, goal, dist = groups.sampler(4)(0)
     assert cand.shape == (4, a, 8, 8, 4) and goal.shape == (4, 8, 8, 4) and dist.shape == (4, a)
+    approach = gs.RankingGroups.from_views([views], "approach")
+    assert len(approach) == p - 1 and approach.distances.shape == (p - 1, a + 1)
+    np.testing.assert_allclose(approach.distances, np.linalg.norm(views.approach_ends[1:, :, :2] - 1.0, axis=-1),
+                               rtol=1e-6)
     good = {"arc_choice": {"3m": {"within_one": 0.95, "regret_m": 0.05}}, "heading_sweep": {"within_15deg": 0.9}}
     bad = {"arc_choice": {"3m": {"within_one": 0.95, "regret_m": 0.2}}, "heading_sweep": {"within_15deg": 0.9}}
     assert gs.meets_targets({"a": good}) and not gs.meets_targets({"a": good, "b": bad})

@@ -61,6 +61,11 @@ class GoalSignalConfig:
     sweep_goal_m: float = 3.0
     sweep_headings: int = 13
     sweep_span_deg: float = 90.0  # headings from -span to +span around the goal direction
+    # Approach choice: arcs at every (speed, yaw rate) of this grid from the same poses, goal this far
+    # ahead (the loop's goal spacing): does the similarity also say how far to drive, not only where?
+    approach_goal_m: float = 5.0
+    approach_speeds: tuple[float, ...] = (0.0, 1 / 3, 2 / 3, 1.0)
+    approach_yaw_rates: tuple[float, ...] = (-0.25, 0.0, 0.25)
     seed: int = 0
 
     @classmethod
@@ -71,6 +76,11 @@ class GoalSignalConfig:
     @property
     def yaw_rates(self) -> np.ndarray:
         return np.linspace(-self.yaw_rate_max, self.yaw_rate_max, self.arcs)
+
+    def approach_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """(speeds [A], yaw rates [A]) of the approach candidates, speed-major."""
+        v, w = np.meshgrid(np.asarray(self.approach_speeds), np.asarray(self.approach_yaw_rates), indexing="ij")
+        return v.ravel(), w.ravel()
 
 
 # ------------------------------------------------------------------------------------------ geometry
@@ -93,14 +103,16 @@ def line_pose(points, s, lookahead: float = 1.2) -> np.ndarray:
     return np.concatenate([at(s), np.arctan2(b[..., 1] - a[..., 1], b[..., 0] - a[..., 0])[..., None]], -1)
 
 
-def arc_ends(poses, speed: float, yaw_rates, seconds: float) -> np.ndarray:
-    """End poses [P, A, 3] of constant-twist arcs (speed, yaw rate) driven for ``seconds`` from poses [P, 3]."""
+def arc_ends(poses, speed, yaw_rates, seconds: float) -> np.ndarray:
+    """End poses [P, A, 3] of constant-twist arcs (speed, yaw rate) driven for ``seconds`` from poses [P, 3];
+    ``speed``: one value or one per arc [A]."""
     poses = np.asarray(poses, np.float64)
     w = np.asarray(yaw_rates, np.float64)[None]
+    v = np.asarray(speed, np.float64)[None] if np.ndim(speed) else float(speed)
     x, y, h = poses[:, :1], poses[:, 1:2], poses[:, 2:3]
     dpsi = w * seconds
     # chord of the arc: length v T sinc(dpsi / 2), at half the heading change
-    chord = speed * seconds * np.sinc(dpsi / (2 * np.pi))
+    chord = v * seconds * np.sinc(dpsi / (2 * np.pi))
     ang = h + dpsi / 2
     return np.stack(np.broadcast_arrays(x + chord * np.cos(ang), y + chord * np.sin(ang), h + dpsi), -1)
 
@@ -124,6 +136,12 @@ class RouteViews:
     sweep_depth: np.ndarray
     sweep_goal_rgb: np.ndarray  # [S, H, W, 3]
     sweep_goal_depth: np.ndarray
+    approach_ends: np.ndarray  # [P, A2, 3] ends of the (speed, yaw rate) grid's arcs
+    approach_goals: np.ndarray  # [P, 3] goal poses approach_goal_m ahead (NaN past the line's end)
+    approach_rgb: np.ndarray  # [P, A2, H, W, 3]
+    approach_depth: np.ndarray
+    approach_goal_rgb: np.ndarray  # [P, H, W, 3] (zeros where there is no goal)
+    approach_goal_depth: np.ndarray
 
 
 def route_poses(reference, cfg: GoalSignalConfig, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -160,21 +178,27 @@ def render_route_views(renderer, route, cfg: GoalSignalConfig) -> RouteViews:
     offsets = np.linspace(-cfg.sweep_span_deg, cfg.sweep_span_deg, cfg.sweep_headings)
     sweep = np.concatenate([np.repeat(sweep_points[:, None, :2], len(offsets), 1),
                             (toward[:, None] + np.radians(offsets)[None])[..., None]], -1)
+    speeds, rates = cfg.approach_grid()
+    a_ends = arc_ends(poses, speeds, rates, cfg.arc_seconds)
+    a_goals = line_pose(ref, s + cfg.approach_goal_m, cfg.goal_lookahead_m)
+    a_goals[s + cfg.approach_goal_m > cum[-1] + 1e-9] = np.nan
     valid_goals = np.nan_to_num(goals, nan=0.0)
-    everything = np.concatenate([ends.reshape(-1, 3), valid_goals.reshape(-1, 3), sweep.reshape(-1, 3), sweep_goal])
-    rgb, depth = renderer.render_many(everything)
-    sizes = np.cumsum([ends[..., 0].size, goals[..., 0].size, sweep[..., 0].size])
-    split = lambda a: np.split(a, sizes)  # noqa: E731
-    (er, gr, sr, sgr), (ed, gd, sd, sgd) = split(rgb), split(depth)
+    parts = [ends.reshape(-1, 3), valid_goals.reshape(-1, 3), sweep.reshape(-1, 3), sweep_goal,
+             a_ends.reshape(-1, 3), np.nan_to_num(a_goals, nan=0.0)]
+    rgb, depth = renderer.render_many(np.concatenate(parts))
+    split = lambda a: np.split(a, np.cumsum([len(p) for p in parts[:-1]]))  # noqa: E731
+    (er, gr, sr, sgr, ar, agr), (ed, gd, sd, sgd, ad, agd) = split(rgb), split(depth)
     frame = rgb.shape[1:]
     missing = np.isnan(goals[..., 0])
     gr = gr.reshape(*goals.shape[:2], *frame)
     gr[missing] = 0
+    agr[np.isnan(a_goals[:, 0])] = 0
     return RouteViews(route.name, poses, s, ends, goals, er.reshape(*ends.shape[:2], *frame),
                       ed.reshape(*ends.shape[:2], *frame[:2]), gr, gd.reshape(*goals.shape[:2], *frame[:2]),
                       sweep_points, offsets, sr.reshape(*sweep.shape[:2], *frame),
                       sd.reshape(*sweep.shape[:2], *frame[:2]),
-                      sgr, sgd)
+                      sgr, sgd, a_ends, a_goals, ar.reshape(*a_ends.shape[:2], *frame),
+                      ad.reshape(*a_ends.shape[:2], *frame[:2]), agr, agd)
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -235,6 +259,27 @@ def arc_choice(views: RouteViews, end_tokens, goal_tokens, distances, objective:
     return out
 
 
+def approach_choice(views: RouteViews, end_tokens, goal_tokens, cfg: GoalSignalConfig,
+                    objective: str = "cosine") -> dict:
+    """Approach metrics: end_tokens [P, A2, N, E] of the (speed, yaw rate) grid, goal_tokens [P, N, E].
+    ``regret_m`` as in the arc choice; ``speed_error`` the |speed| difference (m/s) between the best-scored
+    arc and the arc that ends nearest the goal; each with its uniformly random ``chance_*``."""
+    ok = np.flatnonzero(~np.isnan(views.approach_goals[:, 0]))
+    if not ok.size:
+        return {}
+    score = jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+    sims = np.asarray(score(jnp.asarray(end_tokens[ok]), jnp.asarray(goal_tokens[ok])))  # [P', A2]
+    dist = np.linalg.norm(views.approach_ends[ok, :, :2] - views.approach_goals[ok, None, :2], axis=-1)
+    speeds = cfg.approach_grid()[0]
+    best, near = _best(sims), np.argmin(dist, 1)
+    rows = np.arange(len(ok))
+    return {"n": int(len(ok)), "goal_m": cfg.approach_goal_m,
+            "regret_m": float(np.mean(dist[rows, best] - dist[rows, near])),
+            "chance_regret_m": float(np.mean(dist - dist[rows, near][:, None])),
+            "speed_error": float(np.mean(np.abs(speeds[best] - speeds[near]))),
+            "chance_speed_error": float(np.mean(np.abs(speeds[None] - speeds[near][:, None])))}
+
+
 def heading_sweep(views: RouteViews, sweep_tokens, goal_tokens, objective: str = "cosine") -> dict:
     """Best-scored heading per sweep point: sweep_tokens [S, K, N, E], goal_tokens [S, N, E]."""
     sims = np.asarray(jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))(
@@ -257,7 +302,10 @@ def evaluate_encoder(encoder, views: list[RouteViews], cfg: GoalSignalConfig, ob
         goal = encode_views(encoder, v.goal_rgb, v.goal_depth)
         row = {"arc_choice": arc_choice(v, end, goal, cfg.goal_distances_m, objective),
                "heading_sweep": heading_sweep(v, encode_views(encoder, v.sweep_rgb, v.sweep_depth),
-                                              encode_views(encoder, v.sweep_goal_rgb, v.sweep_goal_depth), objective)}
+                                              encode_views(encoder, v.sweep_goal_rgb, v.sweep_goal_depth), objective),
+               "approach_choice": approach_choice(v, encode_views(encoder, v.approach_rgb, v.approach_depth),
+                                                  encode_views(encoder, v.approach_goal_rgb, v.approach_goal_depth),
+                                                  cfg, objective)}
         if control:
             perm = np.random.default_rng(cfg.seed).permutation(end.shape[-2])
             row["shuffled_patch_control"] = arc_choice(v, end, goal, cfg.goal_distances_m, objective, shuffle=perm)
@@ -270,7 +318,8 @@ def evaluate_encoder(encoder, views: list[RouteViews], cfg: GoalSignalConfig, ob
 
 def training_views(seeds, repeats: int, routes, env_cfg=None, batch: int = 128, log=say) -> list[RouteViews]:
     """Views for fitting encoders: on each terrain seed (never the evaluation's), ``repeats`` passes over
-    every route with their own pose draws, wider pose noise and arc speeds cycling 0.5 / 1.0 / 0.7 m/s."""
+    every route with their own pose draws, wider pose noise, arc speeds cycling 0.5 / 1.0 / 0.7 m/s and
+    approach goals cycling 5 / 3 / 4 m ahead."""
     from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
     from feelwm_jax.sim.routes import as_route
     from feelwm_jax.sim.views import ViewRenderer
@@ -281,7 +330,7 @@ def training_views(seeds, repeats: int, routes, env_cfg=None, batch: int = 128, 
         renderer = ViewRenderer(env, batch)
         for k in range(repeats):
             cfg = GoalSignalConfig(seed=1000 * int(seed) + k, arc_speed=(0.5, 1.0, 0.7)[k % 3], pose_noise_xy=0.5,
-                                   pose_noise_yaw=0.4)
+                                   pose_noise_yaw=0.4, approach_goal_m=(5.0, 3.0, 4.0)[k % 3])
             out += [render_route_views(renderer, as_route(r), cfg) for r in routes]
             log(f"[goal-signal] training views: terrain seed {seed}, pass {k + 1}/{repeats} "
                 f"({time.perf_counter() - t0:.0f} s)")
@@ -299,16 +348,28 @@ class RankingGroups:
     distances: np.ndarray  # [G, A] metres from each candidate's end to the goal
 
     @classmethod
-    def from_views(cls, views: list[RouteViews]) -> RankingGroups:
+    def from_views(cls, views: list[RouteViews], candidates: str = "arcs") -> RankingGroups:
+        """One group per (pose, goal): the fixed-speed ``"arcs"`` and their goals at every distance, or the
+        ``"approach"`` grid of speeds and yaw rates and its goal."""
+        if candidates not in ("arcs", "approach"):
+            raise ValueError(f"candidates must be 'arcs' or 'approach', got {candidates!r}")
         parts = {k: [] for k in ("cr", "cd", "gr", "gd", "d")}
+
+        def add(ok, cand_rgb, cand_depth, goal_rgb, goal_depth, ends, goal):
+            parts["cr"].append(cand_rgb[ok])
+            parts["cd"].append(cand_depth[ok].astype(np.float16))
+            parts["gr"].append(goal_rgb[ok])
+            parts["gd"].append(goal_depth[ok].astype(np.float16))
+            parts["d"].append(np.linalg.norm(ends[ok, :, :2] - goal[ok, None, :2], axis=-1))
+
         for v in views:
+            if candidates == "approach":
+                add(~np.isnan(v.approach_goals[:, 0]), v.approach_rgb, v.approach_depth, v.approach_goal_rgb,
+                    v.approach_goal_depth, v.approach_ends, v.approach_goals)
+                continue
             for j in range(v.goals.shape[1]):
-                ok = ~np.isnan(v.goals[:, j, 0])
-                parts["cr"].append(v.end_rgb[ok])
-                parts["cd"].append(v.end_depth[ok].astype(np.float16))
-                parts["gr"].append(v.goal_rgb[ok, j])
-                parts["gd"].append(v.goal_depth[ok, j].astype(np.float16))
-                parts["d"].append(np.linalg.norm(v.ends[ok, :, :2] - v.goals[ok, j, None, :2], axis=-1))
+                add(~np.isnan(v.goals[:, j, 0]), v.end_rgb, v.end_depth, v.goal_rgb[:, j], v.goal_depth[:, j],
+                    v.ends, v.goals[:, j])
         cat = {k: np.concatenate(p) for k, p in parts.items()}
         return cls(cat["cr"], cat["cd"], cat["gr"], cat["gd"], cat["d"].astype(np.float32))
 
@@ -357,9 +418,10 @@ def encoder_rate(encoder, frames: int = 256, reps: int = 5) -> float:
 def _summary(row: dict) -> str:
     parts = []
     for route, r in row["routes"].items():
-        a, h = r["arc_choice"].get("3m", {}), r["heading_sweep"]
+        a, h, ap = r["arc_choice"].get("3m", {}), r["heading_sweep"], r.get("approach_choice", {})
         parts.append(f"{route} {a.get('within_one', float('nan')):.2f}/{a.get('regret_m', float('nan')):.2f}m "
-                     f"sweep {h['within_15deg']:.2f}")
+                     f"sweep {h['within_15deg']:.2f} approach {ap.get('regret_m', float('nan')):.2f}m "
+                     f"(chance {ap.get('chance_regret_m', float('nan')):.2f})")
     return f"{row['encoder']} {row['grid']}x{row['grid']}x{row['dim']} {row['objective']}: " + ", ".join(parts)
 
 
@@ -464,16 +526,22 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     if env_cfg.camera_size != (conv_cfg.image_size, conv_cfg.image_size):
         raise ValueError(f"the camera renders {env_cfg.camera_size}, the encoder takes {conv_cfg.image_size} px")
     t0 = time.perf_counter()
-    groups = RankingGroups.from_views(training_views(seeds, repeats, routes, env_cfg, log=log))
+    views = training_views(seeds, repeats, routes, env_cfg, log=log)
+    arcs, approach = RankingGroups.from_views(views, "arcs"), RankingGroups.from_views(views, "approach")
+    del views
     render_s = time.perf_counter() - t0
-    log(f"[fit-encoder] {len(groups)} ranking groups of {groups.distances.shape[1]} candidates from terrain seeds "
-        f"{list(seeds)} in {render_s:.0f} s; training {fit_cfg.steps} steps")
-    params, losses = conv.fit(groups.sampler(fit_cfg.batch, fit_cfg.seed), conv_cfg, fit_cfg, log=log)
+    log(f"[fit-encoder] {len(arcs)} arc groups of {arcs.distances.shape[1]} candidates and {len(approach)} approach "
+        f"groups of {approach.distances.shape[1]} from terrain seeds {list(seeds)} in {render_s:.0f} s; "
+        f"training {fit_cfg.steps} steps")
+    # Steps alternate between the two kinds: where to turn (arcs) and how far to drive (approach).
+    samplers = (arcs.sampler(fit_cfg.batch, fit_cfg.seed), approach.sampler(fit_cfg.batch, fit_cfg.seed + 1))
+    params, losses = conv.fit(lambda i: samplers[i % 2](i // 2), conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
     meta = {"terrain_seeds": [int(s) for s in seeds], "repeats": repeats, "routes": list(routes),
             "world": env_cfg.world,
             "world_spec_sha256": hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest(),
-            "camera_mount": env_cfg.camera_mount, "groups": len(groups), "fit": dataclasses.asdict(fit_cfg),
+            "camera_mount": env_cfg.camera_mount, "groups": len(arcs), "approach_groups": len(approach),
+            "fit": dataclasses.asdict(fit_cfg),
             "final_loss": float(np.mean(losses[-fit_cfg.log_every:])), "render_s": round(render_s, 1),
             "train_s": round(time.perf_counter() - t0 - render_s, 1)}
     conv.save(out, params, conv_cfg, meta)
