@@ -5,7 +5,8 @@ which knob closes the gap between the oracle and the reference follower?
     python experiments/oracle_sweep.py --route park --until-goal 2 --knob noise_correlation_s --values 0 2 1000
 
 ``--knob`` names a field of ``plan.PlannerConfig`` (num_candidates, goal_objective, noise_correlation_s,
-prior_mean ...; tuples as comma lists, e.g. ``--values 0.5,0,0 0.8,0,0``) or of ``closed_loop.LoopConfig``
+prior_mean ...; tuples as comma lists, e.g. ``--values 0.5,0,0 0.8,0,0`` or, per rate, ``--knob
+noise_correlation_s --values 1000,0,0``) or of ``closed_loop.LoopConfig``
 (goal_radius, pass_corridor, replan_every). Every value runs the same paired episodes (same starts, same
 keys) with the paper's planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw
 vibration, time to goal, how each episode ended) and writes them all to --out, after every value (a crash
@@ -23,8 +24,9 @@ from pathlib import Path
 
 
 def parse_value(text: str, current):
-    """A command-line value in the type of the field's default (bool, int, float, str or a tuple of floats)."""
-    if isinstance(current, tuple):
+    """A command-line value in the type of the field's default (bool, int, float, str), or a tuple of floats
+    when it is a comma list (``0.5,0,0``)."""
+    if isinstance(current, tuple) or "," in text:
         return tuple(float(v) for v in text.split(","))
     if isinstance(current, bool):
         return text.lower() in ("1", "true", "yes")

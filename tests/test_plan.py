@@ -177,6 +177,14 @@ def test_correlated_noise_is_unit_variance_ar1():
     assert abs(np.corrcoef(independent[..., 0, 0].ravel(), independent[..., 1, 0].ravel())[0, 1]) < 0.03
     with pytest.raises(ValueError, match="noise_correlation_s"):
         plan.PlannerConfig(noise_correlation_s=-1.0)
+    # One time per rate: a constant speed offset per candidate, independent yaw rates.
+    per_rate = np.asarray(plan.sampling_noise(jax.random.key(4), dataclasses.replace(
+        cfg, noise_correlation_s=(1e6, 0.0, 0.0)))).reshape(-1, cfg.horizon, 3)
+    assert np.corrcoef(per_rate[:, 0, 0], per_rate[:, -1, 0])[0, 1] > 0.99
+    assert abs(np.corrcoef(per_rate[:, 0, 2], per_rate[:, 1, 2])[0, 1]) < 0.05
+    np.testing.assert_allclose(per_rate.std(axis=0), 1.0, atol=0.03)
+    with pytest.raises(ValueError, match="noise_correlation_s"):
+        plan.PlannerConfig(noise_correlation_s=(1.0, 0.0))
 
 
 def test_bad_input_is_refused():

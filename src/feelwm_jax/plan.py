@@ -46,8 +46,9 @@ class PlannerConfig:
     min_std: tuple[float, float, float] = (0.02, 0.005, 0.02)  # std floor
     goal_objective: str = "cosine"  # the goal term s_goal: see GOAL_OBJECTIVES (paper: "cosine")
     # Correlation time (s) of the sampling noise along the horizon (AR(1) with rho = exp(-dt / tau) per step);
-    # 0: independent per step. See sampling_noise.
-    noise_correlation_s: float = 0.0
+    # 0: independent per step. One value for all three rates, or one per rate (dx/dt, dy/dt, dpsi/dt).
+    # See sampling_noise.
+    noise_correlation_s: float | tuple[float, float, float] = 0.0
 
     def __post_init__(self) -> None:
         if self.num_candidates < 1:
@@ -63,10 +64,18 @@ class PlannerConfig:
             raise ValueError(f"step durations must be positive, got {self.step_durations_s}")
         if any(lo > hi for lo, hi in zip(self.rate_low, self.rate_high, strict=True)):
             raise ValueError(f"rate_low {self.rate_low} exceeds rate_high {self.rate_high}")
-        if self.noise_correlation_s < 0:
-            raise ValueError(f"noise_correlation_s must be >= 0, got {self.noise_correlation_s}")
+        taus = self.correlation_times
+        if len(taus) != 3 or min(taus) < 0:
+            raise ValueError(f"noise_correlation_s must be >= 0 (one value, or one per rate), "
+                             f"got {self.noise_correlation_s}")
         if self.goal_objective not in GOAL_OBJECTIVES:
             raise ValueError(f"goal_objective must be one of {GOAL_OBJECTIVES}, got {self.goal_objective!r}")
+
+    @property
+    def correlation_times(self) -> tuple[float, ...]:
+        """The sampling-noise correlation time of each rate (dx/dt, dy/dt, dpsi/dt)."""
+        tau = self.noise_correlation_s
+        return tuple(float(t) for t in tau) if isinstance(tau, tuple | list) else (float(tau),) * 3
 
     @property
     def horizon(self) -> int:
@@ -178,15 +187,20 @@ def sampling_noise(key, cfg: PlannerConfig) -> jax.Array:
     endpoint hardly depends on the first 0.1 s steps, so with independent noise the steps that are
     executed before the next replan are what the score selects least."""
     xi = jax.random.normal(key, (cfg.iterations, cfg.num_candidates, cfg.horizon, 3))
-    if cfg.noise_correlation_s <= 0:
+    if max(cfg.correlation_times) <= 0:
         return xi
-    return jnp.einsum("hj,ikjc->ikhc", jnp.asarray(ar1_filter(cfg), xi.dtype), xi)
+    filters = np.stack([ar1_filter(cfg, tau) for tau in cfg.correlation_times], -1)  # [H, H, 3]
+    return jnp.einsum("hjc,ikjc->ikhc", jnp.asarray(filters, xi.dtype), xi)
 
 
-def ar1_filter(cfg: PlannerConfig) -> np.ndarray:
+def ar1_filter(cfg: PlannerConfig, tau: float | None = None) -> np.ndarray:
     """The AR(1) recursion of ``sampling_noise`` as a lower-triangular map [H, H] from independent draws:
-    eps = A xi, A[h, j] = sqrt(1 - rho_j^2) prod_{j < k <= h} rho_k (rho_0 = 0: eps_0 = xi_0)."""
-    rho = np.exp(-np.asarray(cfg.step_durations_s, np.float64) / cfg.noise_correlation_s)
+    eps = A xi, A[h, j] = sqrt(1 - rho_j^2) prod_{j < k <= h} rho_k (rho_0 = 0: eps_0 = xi_0).
+    ``tau``: the correlation time (default: the first rate's); tau = 0 gives the identity."""
+    tau = cfg.correlation_times[0] if tau is None else tau
+    if tau <= 0:
+        return np.eye(len(cfg.step_durations_s))
+    rho = np.exp(-np.asarray(cfg.step_durations_s, np.float64) / tau)
     rho[0] = 0.0
     h = len(rho)
     a = np.zeros((h, h))
