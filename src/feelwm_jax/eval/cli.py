@@ -114,7 +114,8 @@ def cmd_fit_encoder(args) -> int:
         return 2
     fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
     out = args.out or encoders.default_conv_weights()
-    summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg)
+    summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg,
+                                 approach=args.approach)
     print(json.dumps(summary))
     return 0
 
@@ -200,4 +201,7 @@ def register_fit_encoder(sub) -> None:
     f.add_argument("--grid", type=int, default=4)
     f.add_argument("--dim", type=int, default=64)
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--approach", action="store_true",
+                   help="also train on approach groups (speed x yaw-rate arcs), alternating with the arc groups: "
+                        "halves the approach regret, costs arc choice and heading sweep (README)")
     f.set_defaults(func=cmd_fit_encoder)

@@ -511,9 +511,11 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
 
 
 def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "forest", "hill"), conv_cfg=None,
-                       fit_cfg=None, env_cfg=None, log=say) -> dict:
+                       fit_cfg=None, env_cfg=None, approach: bool = False, log=say) -> dict:
     """Render ranking groups on ``seeds``, train ``patch_conv`` on them and save it to ``out`` with how it
-    was made (seeds, world spec hash, steps, final loss) in the file's metadata; returns that summary."""
+    was made (seeds, world spec hash, steps, final loss) in the file's metadata; returns that summary.
+    ``approach``: every other step trains on approach groups (speed x yaw-rate arcs) instead of arc groups
+    (the shipped encoder: False)."""
     import hashlib
     import json
 
@@ -527,21 +529,24 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
         raise ValueError(f"the camera renders {env_cfg.camera_size}, the encoder takes {conv_cfg.image_size} px")
     t0 = time.perf_counter()
     views = training_views(seeds, repeats, routes, env_cfg, log=log)
-    arcs, approach = RankingGroups.from_views(views, "arcs"), RankingGroups.from_views(views, "approach")
+    arcs = RankingGroups.from_views(views, "arcs")
+    groups = RankingGroups.from_views(views, "approach") if approach else None
     del views
     render_s = time.perf_counter() - t0
-    log(f"[fit-encoder] {len(arcs)} arc groups of {arcs.distances.shape[1]} candidates and {len(approach)} approach "
-        f"groups of {approach.distances.shape[1]} from terrain seeds {list(seeds)} in {render_s:.0f} s; "
-        f"training {fit_cfg.steps} steps")
-    # Steps alternate between the two kinds: where to turn (arcs) and how far to drive (approach).
-    samplers = (arcs.sampler(fit_cfg.batch, fit_cfg.seed), approach.sampler(fit_cfg.batch, fit_cfg.seed + 1))
-    params, losses = conv.fit(lambda i: samplers[i % 2](i // 2), conv_cfg, fit_cfg, log=log)
+    extra = f" and {len(groups)} approach groups of {groups.distances.shape[1]}" if approach else ""
+    log(f"[fit-encoder] {len(arcs)} arc groups of {arcs.distances.shape[1]} candidates{extra} from terrain seeds "
+        f"{list(seeds)} in {render_s:.0f} s; training {fit_cfg.steps} steps")
+    sample = arcs.sampler(fit_cfg.batch, fit_cfg.seed)
+    if approach:  # steps alternate: where to turn (arcs), how far to drive (approach)
+        samplers = (sample, groups.sampler(fit_cfg.batch, fit_cfg.seed + 1))
+        sample = lambda i: samplers[i % 2](i // 2)  # noqa: E731
+    params, losses = conv.fit(sample, conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
     meta = {"terrain_seeds": [int(s) for s in seeds], "repeats": repeats, "routes": list(routes),
             "world": env_cfg.world,
             "world_spec_sha256": hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest(),
-            "camera_mount": env_cfg.camera_mount, "groups": len(arcs), "approach_groups": len(approach),
-            "fit": dataclasses.asdict(fit_cfg),
+            "camera_mount": env_cfg.camera_mount, "groups": len(arcs),
+            "approach_groups": len(groups) if approach else 0, "fit": dataclasses.asdict(fit_cfg),
             "final_loss": float(np.mean(losses[-fit_cfg.log_every:])), "render_s": round(render_s, 1),
             "train_s": round(time.perf_counter() - t0 - render_s, 1)}
     conv.save(out, params, conv_cfg, meta)
