@@ -9,7 +9,7 @@ prior_mean ...; tuples as comma lists, e.g. ``--values 0.5,0,0 0.8,0,0`` or, per
 noise_correlation_s --values 1000,0,0``) or of ``closed_loop.LoopConfig``
 (goal_radius, pass_corridor, replan_every). Every value runs the same paired episodes (same starts, same
 keys) with the paper's planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw
-vibration, time to goal, how each episode ended) and writes them all to --out, after every value (a crash
+vibration, time to goal, executed speed, path length, how each episode ended) and writes them all to --out, after every value (a crash
 loses nothing already measured).
 """
 
@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     p.add_argument("--values", nargs="+", default=["0"])
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--conv-weights", default=None, help="another patch_conv file (default: the shipped one)")
     p.add_argument("--goals-dir", default="runs/oracle_sweep/goals")
     p.add_argument("--out", default="runs/oracle_sweep/results.json")
     args = p.parse_args(argv)
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
     if args.until_goal:
         route = section(route, args.until_goal)
     goals = load_or_record_goals(args.goals_dir, [route])[route.name]
-    enc = encoders.load(encoders.DEFAULT_CPU)
+    enc = encoders.load(encoders.DEFAULT_CPU, args.conv_weights)
     # The oracle uses no proprio input; identity statistics keep the loop's normalisation a no-op.
     stats = (np.zeros(len(PROPRIO_CHANNELS)), np.ones(len(PROPRIO_CHANNELS)))
     out = Path(args.out)
@@ -90,8 +91,14 @@ def main(argv=None) -> int:
                         planner, loop, seed=args.seed, chunk_steps=40, video_episode=None)
         agg = res.aggregate["True-view oracle"]
         ttg = agg["time_to_goal"]["mean"]
+        # What the robot executed: commanded forward speed over all steps, and how far it drove.
+        speeds = np.concatenate([t.actions[:, 0] / t.actions[:, 3] for t in res.traces])
+        paths = [float(np.sum(np.linalg.norm(np.diff(t.poses[:, :2], axis=0), axis=1))) for t in res.traces]
         row = {args.knob: value, "success": agg["success"]["mean"], "progress": agg["progress"]["mean"],
                "yaw_vibration": agg["yaw_vibration"]["mean"], "time_to_goal": None if np.isnan(ttg) else ttg,
+               "executed_speed": float(speeds.mean()), "executed_speed_p10_p50_p90":
+                   [round(float(x), 3) for x in np.percentile(speeds, [10, 50, 90])],
+               "path_m": paths, "route_m": float(route.length),
                "ends": [t.end for t in res.traces], "time_limit_s": route.time_limit_s,
                "wall_s": round(time.time() - t0, 1)}
         rows.append(row)

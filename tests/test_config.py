@@ -51,6 +51,11 @@ def test_json_round_trip_and_diff():
     assert back == cfg
     other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=64, depth=2))
     assert config.config_diff(cfg, other) == ["model.depth: 4 != 2", "model.width: 128 != 64"]
+    # A config stored before head_coupling existed describes the paper's joint heads it was trained with.
+    stored = __import__("json").loads(cfg.to_json())
+    del stored["model"]["head_coupling"]
+    assert config.Config.from_dict(stored).model.head_coupling == "joint"
+    assert cfg.model.head_coupling == "probe"
 
 
 def test_bad_values_are_rejected():
@@ -60,3 +65,5 @@ def test_bad_values_are_rejected():
         config.TrainConfig(batch_size=0)
     with pytest.raises(ValueError, match="unknown ModelConfig fields"):
         config.Config.from_dict({"model": {"widht": 3}, "train": {}})
+    with pytest.raises(ValueError, match="head_coupling"):
+        config.ModelConfig(head_coupling="detached")

@@ -1,5 +1,6 @@
-"""Training: schedules, optimizer masks, the jitted step, overfitting, NaN handling, and the
-paper's claim in miniature (proprio input raises failure AUC on the synthetic source)."""
+"""Training: schedules, optimizer masks, the jitted step, overfitting, NaN handling, the paper's claim
+in miniature (proprio input raises failure AUC on the synthetic source) and, on the same runs, that
+every variant conditions on its actions."""
 
 import dataclasses
 
@@ -10,9 +11,7 @@ import pytest
 
 from feelwm_jax import config, train
 from feelwm_jax.checkpoint import list_checkpoints
-from feelwm_jax.losses import pos_weight_from_frequency
-from feelwm_jax.metrics import roc_auc
-from feelwm_jax.synthetic import SyntheticSource
+from feelwm_jax.eval.fidelity import synthetic_fidelity
 
 
 @pytest.mark.parametrize("frac,want", [(0.0, 1.0), (0.25, 1.0), (0.5, 0.75), (0.75, 0.5), (1.0, 0.5)])
@@ -107,33 +106,25 @@ def test_non_finite_step_leaves_state_unchanged(tiny_train):
         np.testing.assert_array_equal(a, b)
 
 
-def _train_and_auc(variant: str, steps: int = 300, batch_size: int = 16) -> float:
-    base = config.tiny()
-    cfg = dataclasses.replace(
-        base,
-        model=base.model.with_variant(variant),
-        train=dataclasses.replace(base.train, batch_size=batch_size),
-    )
-    src = SyntheticSource(cfg.model, batch_size=batch_size, seed=0)
-    pw = pos_weight_from_frequency(src.positive_fraction)
-    opt = train.make_optimizer(cfg.train, steps)
-    state = train.init_train_state(jax.random.key(0), cfg, opt)
-    state, _ = train.train_loop(
-        state, train.make_train_step(cfg, opt, steps), src.iterate(0), num_steps=steps, pos_weight=pw, log_every=0
-    )
-    eval_step = train.make_eval_step(cfg)
-    labels, scores = [], []
-    for i in range(8):
-        batch = src.batch(i, stream=1)  # held out
-        _, out = eval_step(state.params, batch, pw)
-        labels.append(np.asarray(batch.labels).ravel())
-        scores.append(np.asarray(out.risk_logit).ravel())
-    return roc_auc(np.concatenate(labels), np.concatenate(scores))
+@pytest.fixture(scope="module")
+def synthetic_runs():
+    """Each variant trained once (300 steps, tiny), shared by the AUC and action-sensitivity tests."""
+    return {v: synthetic_fidelity(v) for v in ("visual", "noprop", "full")}
 
 
-def test_proprio_input_raises_failure_auc_on_synthetic_source():
+def test_proprio_input_raises_failure_auc_on_synthetic_source(synthetic_runs):
     """The failure cause is visible only through proprioception: Feel-WM must beat w/o-proprio."""
-    full, noprop = _train_and_auc("full"), _train_and_auc("noprop")
+    full, noprop = synthetic_runs["full"]["auc"], synthetic_runs["noprop"]["auc"]
     assert full > 0.85, full
     assert noprop < 0.65, noprop
     assert full - noprop > 0.25
+
+
+def test_every_variant_uses_its_actions_and_proprio_input_costs_no_visual_fidelity(synthetic_runs):
+    """The synthetic tokens depend only on the actions: another sample's actions must at least double
+    every variant's held-out visual loss, and the full model (whose proprio input is irrelevant to the
+    tokens) must predict them within 1.2x as well as the w/o-proprio model. With the paper's joint heads
+    (``head_coupling="joint"``) the full model's loss was 2.6x and its shuffle gap 1.4x (README)."""
+    for variant, run in synthetic_runs.items():
+        assert run["visual_shuffled"] >= 2.0 * run["visual"], (variant, run)
+    assert synthetic_runs["full"]["visual"] <= 1.2 * synthetic_runs["noprop"]["visual"], synthetic_runs

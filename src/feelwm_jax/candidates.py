@@ -146,7 +146,8 @@ def rollout_candidates(
             cand_tokens, cand_cond, actions[:, :q]
         )
         hidden = dynamics_shared_prefix(params, cfg, x_p, x_s)
-        out = jax.vmap(lambda hh, xi: readout(params, cfg, hh, xi))(hidden, x_in_s[:, -1])
+        last_cond = None if cand_cond is None else cand_cond[:, -1]
+        out = jax.vmap(lambda hh, xi, c: readout(params, cfg, hh, xi, c))(hidden, x_in_s[:, -1], last_cond)
         outs.append(out)
         cand_tokens, cand_cond = advance(out, cand_tokens, cand_cond)
 
@@ -157,7 +158,8 @@ def rollout_candidates(
             act = jax.lax.dynamic_slice_in_dim(actions, j - t + 1, t, axis=1)  # [K, T, 4]
             x_in, x = jax.vmap(lambda a, b, c: embed(a, b, c, jnp.arange(t)))(tok, cond, act)
             hidden = dynamics_shared_prefix(params, cfg, None, x)
-            out = jax.vmap(lambda hh, xi: readout(params, cfg, hh, xi))(hidden, x_in[:, -1])
+            last_cond = None if cond is None else cond[:, -1]
+            out = jax.vmap(lambda hh, xi, c: readout(params, cfg, hh, xi, c))(hidden, x_in[:, -1], last_cond)
             new_tok, new_cond = advance(out, tok, cond)
             return (new_tok[:, 1:], None if new_cond is None else new_cond[:, 1:]), out
 

@@ -53,6 +53,12 @@ class ModelConfig:
     num_targets: int = 4  # P: roughness, angular instability, slip, slope (legged robot: 5)
     proprio_input: bool = True  # variant flag: condition on the proprio window
     physical_heads: bool = True  # variant flag: predict proprio features and failure risk
+    # How the physical heads couple to the trunk. "joint" (the paper): they pool h_t and their losses train
+    # the whole model. "probe" (ours, the default): they read stop_gradient(pool(h_t)) and the current
+    # frame's proprio embedding, so the physical losses train the heads and the proprio encoder but not
+    # the visual pathway. Measured on the synthetic source (README, "Physical heads"): with "joint" the
+    # full model's visual loss is 2.6x the w/o-proprio model's and shuffling its actions costs only 1.4x.
+    head_coupling: str = "probe"
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
 
@@ -69,6 +75,8 @@ class ModelConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.head_coupling not in ("joint", "probe"):
+            raise ValueError(f"head_coupling must be 'joint' or 'probe', got {self.head_coupling!r}")
 
     @property
     def variant(self) -> str:
@@ -95,6 +103,12 @@ class ModelConfig:
     def tokens_per_frame(self) -> int:
         """Tokens per frame inside the transformer (M with the resampler, else N)."""
         return self.resampler_latents or self.num_tokens
+
+    @property
+    def head_input_dim(self) -> int:
+        """Input width of the pooled physical heads: D, plus the proprio embedding for probe heads."""
+        skip = self.head_coupling == "probe" and self.proprio_input
+        return self.width + (self.proprio_embed_dim if skip else 0)
 
     @property
     def cond_dim(self) -> int:
@@ -152,8 +166,9 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
+        # Configs stored before head_coupling existed were trained with the paper's joint heads.
         return cls(
-            model=_dataclass_from_dict(ModelConfig, d["model"]),
+            model=_dataclass_from_dict(ModelConfig, {"head_coupling": "joint", **d["model"]}),
             train=_dataclass_from_dict(TrainConfig, d["train"]),
             name=d.get("name", "custom"),
         )

@@ -63,7 +63,7 @@ def param_spec(cfg: ModelConfig) -> Params:
         spec["feedback"] = nn.init_dense(cfg.num_targets, cfg.proprio_embed_dim)
     if cfg.physical_heads:
         for name, out in (("head_proprio", cfg.num_targets), ("head_risk", 1)):
-            spec[name] = {"norm": nn.init_layernorm(d), "mlp": nn.init_mlp(d, cfg.head_hidden, out)}
+            spec[name] = {"norm": nn.init_layernorm(d), "mlp": nn.init_mlp(cfg.head_input_dim, cfg.head_hidden, out)}
     if cfg.resampler_latents:
         spec["resampler"] = {
             "emb_latents": nn.normal((cfg.resampler_latents, d)),
@@ -190,8 +190,10 @@ def embed_frames(
     return x_in, lat + temporal
 
 
-def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array) -> StepOutput:
-    """Heads on the current frame's representation h [S, D] (x_in_last [N, D] for the resampler)."""
+def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array,
+            cond_last: jax.Array | None = None) -> StepOutput:
+    """Heads on the current frame's representation h [S, D] (x_in_last [N, D] for the resampler;
+    cond_last [Pe]: the current frame's proprio embedding, read by probe heads)."""
     if cfg.resampler_latents:
         h = _cross_block(params["resampler"]["restore"], x_in_last, h, cfg)  # back to the N-token grid
     eps = cfg.layer_norm_eps
@@ -201,10 +203,17 @@ def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array
         return StepOutput(next_tokens, None, None)
     # What the robot will undergo is a property of the whole view: pool across patches first.
     pooled = jnp.mean(h, axis=0)
-    hp, hr = params["head_proprio"], params["head_risk"]
-    proprio = nn.mlp(hp["mlp"], nn.layernorm(hp["norm"], pooled, eps))
-    risk = nn.mlp(hr["mlp"], nn.layernorm(hr["norm"], pooled, eps))[0]
-    return StepOutput(next_tokens, proprio, risk)
+    probe = cfg.head_coupling == "probe"
+    if probe:  # the physical losses do not train the visual pathway (ModelConfig.head_coupling)
+        pooled = jax.lax.stop_gradient(pooled)
+    if probe and cfg.proprio_input and cond_last is None:
+        raise ValueError("probe heads of a model with proprio input need the current frame's proprio embedding")
+
+    def head(p):
+        z = nn.layernorm(p["norm"], pooled, eps)
+        return nn.mlp(p["mlp"], jnp.concatenate([z, cond_last]) if probe and cfg.proprio_input else z)
+
+    return StepOutput(next_tokens, head(params["head_proprio"]), head(params["head_risk"])[0])
 
 
 def step(
@@ -224,7 +233,7 @@ def step(
     """
     x_in, x = embed_frames(params, cfg, tokens, cond, actions, jnp.arange(tokens.shape[0]))
     h = dynamics(params, cfg, x, key)[-1]  # [S, D], the current frame's representation
-    return readout(params, cfg, h, x_in[-1])
+    return readout(params, cfg, h, x_in[-1], None if cond is None else cond[-1])
 
 
 def feedback(params: Params, proprio: jax.Array) -> jax.Array:

@@ -139,7 +139,11 @@ class TorchFeelWM(nn.Module):
         if not self.cfg.physical_heads:
             return next_tokens, None, None
         pooled = h.mean(dim=1)
-        return next_tokens, self.prop_mlp(self.prop_norm(pooled)), self.risk_mlp(self.risk_norm(pooled))[:, 0]
+        skip = self.cfg.head_coupling == "probe" and cond is not None  # probe heads also read the proprio embedding
+        zp, zr = self.prop_norm(pooled), self.risk_norm(pooled)
+        if skip:
+            zp, zr = torch.cat([zp, cond[:, -1]], dim=-1), torch.cat([zr, cond[:, -1]], dim=-1)
+        return next_tokens, self.prop_mlp(zp), self.risk_mlp(zr)[:, 0]
 
     def rollout(self, tokens, cond, actions):
         """Autoregressive rollout with a sliding window (the window re-run every step).
