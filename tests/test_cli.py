@@ -65,3 +65,31 @@ def test_bench_planner_prints_the_json_fields(capsys):
     assert result["fast_vs_plain_plan_max_abs_diff"] < 1e-4
     assert result["torch_eager_replan_ms"] is None and "not run" in result["torch_note"]  # --no-torch
     assert result["scaling"][0]["envs"] == 2 and result["scaling"][0]["candidate_steps_per_s"] > 0
+
+
+def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
+    """Failures are rare: when the first held-out batches hold no unsafe step, the AUC keeps drawing
+    held-out batches (the losses still average the first ones) instead of reporting NaN."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from feelwm_jax.cli import _evaluate
+
+    class RareFailures:  # batch i: 8 x 4 steps, unsafe steps only from batch 6 on (scored higher)
+        def batch(self, i, stream):
+            assert stream == 1
+            labels = np.zeros((8, 4), np.float32)
+            if i >= 6:
+                labels[:4] = 1.0
+            return SimpleNamespace(valid=np.ones((8, 4), np.float32), labels=labels, index=i)
+
+    def eval_step(params, batch, pos_weight):
+        return {"loss": float(batch.index)}, SimpleNamespace(risk_logit=2.0 * batch.labels - 1.0)
+
+    out = _evaluate(eval_step, None, RareFailures(), 1.0, 2, physical=True)
+    assert out["loss"] == 0.5  # the mean over the first two batches only
+    assert out["failure_auc"] == 1.0
+    assert out["failure_auc_counts"] == {"unsafe": 32, "safe": 224, "batches": 8}  # 16 unsafe per batch from 6 on
+    none = _evaluate(eval_step, None, RareFailures(), 1.0, 2, physical=True, max_batches=4)
+    assert none["failure_auc"] is None and none["failure_auc_counts"] == {"unsafe": 0, "safe": 128, "batches": 4}

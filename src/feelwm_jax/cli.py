@@ -56,24 +56,38 @@ def _make_source(args, cfg):
     raise SystemExit("feelwm train: choose a data source (--synthetic or --dataset DS)")
 
 
-def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical: bool) -> dict:
+def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical: bool, min_each: int = 20,
+              max_batches: int = 200) -> dict:
+    """Held-out losses averaged over ``num_batches`` batches and, for models with physical heads, the failure
+    AUC. Failures are rare, so a few batches often hold no unsafe step and the AUC would be undefined: the
+    AUC keeps drawing held-out batches until it has ``min_each`` unsafe and safe valid steps (or
+    ``max_batches`` batches). ``failure_auc`` is None when the held-out data has only one class then;
+    ``failure_auc_counts`` says what it was computed on."""
     import jax
 
     from feelwm_jax.metrics import roc_auc
 
     sums: dict[str, float] = {}
     labels, scores = [], []
-    for i in range(num_batches):
+    positives = negatives = 0
+    i = 0
+    while i < num_batches or (physical and min(positives, negatives) < min_each and i < max_batches):
         batch = source.batch(i, stream=1)
         metrics, outputs = eval_step(params, batch, pos_weight)
-        for k, v in jax.device_get(metrics).items():
-            sums[k] = sums.get(k, 0.0) + float(v) / num_batches
+        if i < num_batches:
+            for k, v in jax.device_get(metrics).items():
+                sums[k] = sums.get(k, 0.0) + float(v) / num_batches
         if physical:
             mask = np.asarray(batch.valid) > 0
             labels.append(np.asarray(batch.labels)[mask])
             scores.append(np.asarray(outputs.risk_logit)[mask])
+            positives += int(np.sum(labels[-1] > 0.5))
+            negatives += int(np.sum(labels[-1] <= 0.5))
+        i += 1
     if physical:
-        sums["failure_auc"] = roc_auc(np.concatenate(labels), np.concatenate(scores))
+        both = positives > 0 and negatives > 0
+        sums["failure_auc"] = float(roc_auc(np.concatenate(labels), np.concatenate(scores))) if both else None
+        sums["failure_auc_counts"] = {"unsafe": positives, "safe": negatives, "batches": i}
     return sums
 
 
@@ -135,7 +149,7 @@ def cmd_train(args) -> int:
         "batch_size": cfg.train.batch_size,
         "initial_loss": initial["loss"],
         "final_loss": final["loss"],
-        **{k: v for k, v in final.items() if k.startswith("loss_") or k == "failure_auc"},
+        **{k: v for k, v in final.items() if k.startswith("loss_") or k.startswith("failure_auc")},
         "initial_terms": {k: v for k, v in initial.items() if k.startswith("loss_")},
         "eval": "autoregressive rollout on held-out batches, no dropout",
         "train_loss_last": train.summarize(history).get("loss"),
