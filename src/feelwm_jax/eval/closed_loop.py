@@ -134,6 +134,7 @@ class ClosedLoop:
         starts = np.concatenate([[0], np.cumsum(self.worlds)])
         self.slices = tuple(slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True))
         self.kind_id = jnp.asarray(np.repeat([METHOD_KINDS.index(m.kind) for m in methods], self.worlds), jnp.int32)
+        self.planned = jnp.asarray(np.repeat([m.kind in PLANNED for m in methods], self.worlds))
         self.pcfg, self.cfg = planner_cfg, loop_cfg
         self.goal_tokens, self.goal_xy = jnp.asarray(goal_tokens), jnp.asarray(goal_xy)
         self.n_goals = jnp.asarray(n_goals, jnp.int32)
@@ -259,7 +260,7 @@ class ClosedLoop:
         # plan at once (the whole batch is replanned and only it takes the result; restarts are rare) and
         # executes it from its first step until the next common replan.
         k = ls.step % self.cfg.replan_every
-        take = (k == 0) | new_ep
+        take = (k == 0) | (new_ep & self.planned)  # a restarted controller world needs no plan
         if any(m.kind in PLANNED for m in self.methods):
             fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, k_plan, new_ep),
                                  lambda: ls.plan_rates)

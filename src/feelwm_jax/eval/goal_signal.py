@@ -31,6 +31,7 @@ Shapes: P poses, A arcs, D goal distances, N patch tokens, E token dim, G groups
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 
@@ -225,6 +226,13 @@ def encode_views(encoder, rgb, depth, batch: int = 256) -> np.ndarray:
     return tokens.reshape(*lead, *tokens.shape[1:])
 
 
+@functools.cache
+def _scorer(objective: str):
+    """Jitted ``plan.goal_score`` over a leading axis of (candidates [..., A, N, E], goal [..., N, E]) pairs,
+    one per objective (built once, shared by every measurement)."""
+    return jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+
+
 def _best(sims: np.ndarray, seed: int = 0) -> np.ndarray:
     """Row-wise argmax, ties broken uniformly at random (seeded): a view set that cannot tell its
     candidates apart scores at chance, not at whichever index comes first."""
@@ -237,7 +245,7 @@ def arc_choice(views: RouteViews, end_tokens, goal_tokens, distances, objective:
                shuffle=None) -> dict:
     """Arc-choice metrics per goal distance ``"3m"``, ... end_tokens [P, A, N, E], goal_tokens [P, D, N, E];
     with ``shuffle`` (a permutation of N) the goal's patches are reordered (the control)."""
-    score = jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+    score = _scorer(objective)
     out = {}
     for j, d in enumerate(distances):
         ok = np.flatnonzero(~np.isnan(views.goals[:, j, 0]))
@@ -267,7 +275,7 @@ def approach_choice(views: RouteViews, end_tokens, goal_tokens, cfg: GoalSignalC
     ok = np.flatnonzero(~np.isnan(views.approach_goals[:, 0]))
     if not ok.size:
         return {}
-    score = jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+    score = _scorer(objective)
     sims = np.asarray(score(jnp.asarray(end_tokens[ok]), jnp.asarray(goal_tokens[ok])))  # [P', A2]
     dist = np.linalg.norm(views.approach_ends[ok, :, :2] - views.approach_goals[ok, None, :2], axis=-1)
     speeds = cfg.approach_grid()[0]
@@ -282,8 +290,7 @@ def approach_choice(views: RouteViews, end_tokens, goal_tokens, cfg: GoalSignalC
 
 def heading_sweep(views: RouteViews, sweep_tokens, goal_tokens, objective: str = "cosine") -> dict:
     """Best-scored heading per sweep point: sweep_tokens [S, K, N, E], goal_tokens [S, N, E]."""
-    sims = np.asarray(jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))(
-        jnp.asarray(sweep_tokens), jnp.asarray(goal_tokens)))
+    sims = np.asarray(_scorer(objective)(jnp.asarray(sweep_tokens), jnp.asarray(goal_tokens)))
     offsets = views.sweep_offsets_deg
     errors = np.abs(offsets[_best(sims)])
     return {"n": int(len(errors)), "mean_error_deg": float(errors.mean()),
