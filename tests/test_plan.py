@@ -217,9 +217,9 @@ def test_nan_candidates_rank_last():
 # ---- the real world model ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("variant", ["visual", "noprop", "full"])
-def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant):
-    cfg = tiny_cfg.model.with_variant(variant)
+@pytest.mark.parametrize("variant,residual", [("visual", True), ("noprop", True), ("full", True), ("full", False)])
+def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, residual):
+    cfg = dataclasses.replace(tiny_cfg.model.with_variant(variant), residual_tokens=residual)
     params = dict(tiny_params[variant])
     params["film"] = {**params["film"], "fc2": {**params["film"]["fc2"]}}
     params["film"]["fc2"]["w"] = 0.1 * jax.random.normal(jax.random.key(9), params["film"]["fc2"]["w"].shape)

@@ -147,7 +147,8 @@ def rollout_candidates(
         )
         hidden = dynamics_shared_prefix(params, cfg, x_p, x_s)
         last_cond = None if cand_cond is None else cand_cond[:, -1]
-        out = jax.vmap(lambda hh, xi, c: readout(params, cfg, hh, xi, c))(hidden, x_in_s[:, -1], last_cond)
+        out = jax.vmap(lambda hh, xi, c, tk: readout(params, cfg, hh, xi, c, tk))(hidden, x_in_s[:, -1], last_cond,
+                                                                                   cand_tokens[:, -1])
         outs.append(out)
         cand_tokens, cand_cond = advance(out, cand_tokens, cand_cond)
 
@@ -159,7 +160,8 @@ def rollout_candidates(
             x_in, x = jax.vmap(lambda a, b, c: embed(a, b, c, jnp.arange(t)))(tok, cond, act)
             hidden = dynamics_shared_prefix(params, cfg, None, x)
             last_cond = None if cond is None else cond[:, -1]
-            out = jax.vmap(lambda hh, xi, c: readout(params, cfg, hh, xi, c))(hidden, x_in[:, -1], last_cond)
+            out = jax.vmap(lambda hh, xi, c, tk: readout(params, cfg, hh, xi, c, tk))(hidden, x_in[:, -1], last_cond,
+                                                                                       tok[:, -1])
             new_tok, new_cond = advance(out, tok, cond)
             return (new_tok[:, 1:], None if new_cond is None else new_cond[:, 1:]), out
 

@@ -59,6 +59,11 @@ class ModelConfig:
     # the visual pathway. Measured on the synthetic source (README, "Physical heads"): with "joint" the
     # full model's visual loss is 2.6x the w/o-proprio model's and shuffling its actions costs only 1.4x.
     head_coupling: str = "probe"
+    # The visual head predicts the next frame's tokens (False, the paper) or their change from the current
+    # frame's (True, ours, the default: next = current + head). On the synthetic source (eval.fidelity, tiny,
+    # 300 steps) the direct head predicted the first 0.1 s step 3.1x worse than copying the current frame;
+    # the residual head 0.38x, and the full model's held-out visual loss fell 0.099 -> 0.065 (README).
+    residual_tokens: bool = True
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
 
@@ -166,9 +171,9 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
-        # Configs stored before head_coupling existed were trained with the paper's joint heads.
+        # Configs stored before head_coupling / residual_tokens existed: the paper's joint heads, direct tokens.
         return cls(
-            model=_dataclass_from_dict(ModelConfig, {"head_coupling": "joint", **d["model"]}),
+            model=_dataclass_from_dict(ModelConfig, {"head_coupling": "joint", "residual_tokens": False, **d["model"]}),
             train=_dataclass_from_dict(TrainConfig, d["train"]),
             name=d.get("name", "custom"),
         )

@@ -191,14 +191,19 @@ def embed_frames(
 
 
 def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array,
-            cond_last: jax.Array | None = None) -> StepOutput:
+            cond_last: jax.Array | None = None, tokens_last: jax.Array | None = None) -> StepOutput:
     """Heads on the current frame's representation h [S, D] (x_in_last [N, D] for the resampler;
-    cond_last [Pe]: the current frame's proprio embedding, read by probe heads)."""
+    cond_last [Pe]: the current frame's proprio embedding, read by probe heads; tokens_last [N, E]: the
+    current frame's tokens, which residual models add their prediction to)."""
     if cfg.resampler_latents:
         h = _cross_block(params["resampler"]["restore"], x_in_last, h, cfg)  # back to the N-token grid
     eps = cfg.layer_norm_eps
     hv = params["head_visual"]
     next_tokens = nn.dense(hv["out"], nn.layernorm(hv["norm"], h, eps))
+    if cfg.residual_tokens:
+        if tokens_last is None:
+            raise ValueError("a residual_tokens model needs the current frame's tokens")
+        next_tokens = tokens_last + next_tokens
     if not cfg.physical_heads:
         return StepOutput(next_tokens, None, None)
     # What the robot will undergo is a property of the whole view: pool across patches first.
@@ -233,7 +238,7 @@ def step(
     """
     x_in, x = embed_frames(params, cfg, tokens, cond, actions, jnp.arange(tokens.shape[0]))
     h = dynamics(params, cfg, x, key)[-1]  # [S, D], the current frame's representation
-    return readout(params, cfg, h, x_in[-1], None if cond is None else cond[-1])
+    return readout(params, cfg, h, x_in[-1], None if cond is None else cond[-1], tokens[-1])
 
 
 def feedback(params: Params, proprio: jax.Array) -> jax.Array:

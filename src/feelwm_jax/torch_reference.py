@@ -136,6 +136,8 @@ class TorchFeelWM(nn.Module):
             x = block(x, self.mask)
         h = self.final_norm(x).reshape(b, t, n, -1)[:, -1]
         next_tokens = self.vis_out(self.vis_norm(h))
+        if self.cfg.residual_tokens:
+            next_tokens = tokens[:, -1] + next_tokens
         if not self.cfg.physical_heads:
             return next_tokens, None, None
         pooled = h.mean(dim=1)
