@@ -128,3 +128,17 @@ def test_every_variant_uses_its_actions_and_proprio_input_costs_no_visual_fideli
     for variant, run in synthetic_runs.items():
         assert run["visual_shuffled"] >= 2.0 * run["visual"], (variant, run)
     assert synthetic_runs["full"]["visual"] <= 1.2 * synthetic_runs["noprop"]["visual"], synthetic_runs
+
+
+def test_fidelity_benchmark_tells_a_trained_model_from_an_untrained_one(synthetic_runs):
+    """The offline fidelity benchmark on the synthetic source (known dynamics): every trained variant beats
+    the copy-the-last-frame baseline at every step duration and shows an action-shuffle gap; an untrained
+    model does neither."""
+    for variant, run in synthetic_runs.items():
+        assert run["copy_ratio"] < 0.5, (variant, run["copy_ratio"])
+        for dt, curves in run["per_dt"].items():
+            assert max(curves["copy_ratio"]) < 1.0, (variant, dt, curves["copy_ratio"])
+    untrained = synthetic_fidelity("full", steps=0)
+    assert untrained["copy_ratio"] > 1.0 and untrained["copy_ratio_at_1s"] > 1.0, untrained
+    assert untrained["ratio"] < 1.1, untrained
+    assert set(untrained["per_dt"]) == {"0.1", "0.2", "0.5", "1"}

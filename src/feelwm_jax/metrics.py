@@ -1,4 +1,4 @@
-"""Prediction metrics on host arrays: failure-risk ROC AUC and R^2 of physical features."""
+"""Prediction metrics on host arrays: failure-risk ROC AUC, rank correlation and R^2 of physical features."""
 
 from __future__ import annotations
 
@@ -14,14 +14,28 @@ def roc_auc(labels, scores) -> float:
     n_pos, n_neg = int(labels.sum()), int((~labels).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = np.argsort(scores, kind="mergesort")
-    sorted_scores = scores[order]
-    ranks = np.empty(len(scores), np.float64)
-    # Average ranks over ties so that equal scores contribute one half.
-    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
-    avg = first + (counts - 1) / 2.0 + 1.0
-    ranks[order] = np.repeat(avg, counts)
-    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    r = ranks(scores)  # ties count one half
+    return float((r[labels].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def ranks(x) -> np.ndarray:
+    """1-based ranks of a 1-d array, ties given their average rank."""
+    x = np.asarray(x, np.float64).ravel()
+    order = np.argsort(x, kind="mergesort")
+    _, first, counts = np.unique(x[order], return_index=True, return_counts=True)
+    out = np.empty(len(x), np.float64)
+    out[order] = np.repeat(first + (counts - 1) / 2.0 + 1.0, counts)
+    return out
+
+
+def spearman(a, b) -> float:
+    """Spearman rank correlation of two 1-d arrays (Pearson on average ranks). NaN when either is constant."""
+    ra, rb = ranks(a), ranks(b)
+    if ra.shape != rb.shape:
+        raise ValueError(f"spearman: shapes {ra.shape} and {rb.shape} differ")
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = np.sqrt(np.sum(ra * ra) * np.sum(rb * rb))
+    return float(np.sum(ra * rb) / denom) if denom > 0 else float("nan")
 
 
 def r2_score(target, pred, axis: int = 0) -> np.ndarray:

@@ -110,6 +110,10 @@ class DatasetSource:
         flat = np.concatenate([p for p, _ in per_stride]) if per_stride else np.zeros(0, int)
         return flat, per_stride
 
+    def anchors(self, split: str) -> int:
+        """How many present frames (over all step durations) the split offers."""
+        return int(self._splits[split][0].size)
+
     @property
     def positive_fraction(self) -> float:
         return float(self.manifest["positive_fraction_train"])
