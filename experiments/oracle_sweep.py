@@ -3,14 +3,17 @@ which knob closes the gap between the oracle and the reference follower?
 
     python experiments/oracle_sweep.py --route park --knob goal_radius --values 1 2 3 --episodes 4
     python experiments/oracle_sweep.py --route park --until-goal 2 --knob noise_correlation_s --values 0 2 1000
+    python experiments/oracle_sweep.py --route park --knob prior_mean --values 0.5,0,0 0.8,0,0 \
+        --set warm_start_keep=0,1,1
 
 ``--knob`` names a field of ``plan.PlannerConfig`` (num_candidates, goal_objective, noise_correlation_s,
 prior_mean ...; tuples as comma lists, e.g. ``--values 0.5,0,0 0.8,0,0`` or, per rate, ``--knob
 noise_correlation_s --values 1000,0,0``) or of ``closed_loop.LoopConfig``
-(goal_radius, pass_corridor, replan_every). Every value runs the same paired episodes (same starts, same
-keys) with the paper's planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw
-vibration, time to goal, executed speed, path length, how each episode ended) and writes them all to --out, after every value (a crash
-loses nothing already measured).
+(goal_radius, pass_corridor, replan_every, warm_start_keep); ``--set FIELD=VALUE`` fixes other fields of
+either for every row. Every value runs the same paired episodes (same starts, same keys) with the paper's
+planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw vibration, time to goal,
+executed speed, path length, how each episode ended) and writes them all to --out after every value (a
+crash loses nothing already measured).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--until-goal", type=int, default=0, help="drive the route only up to this route goal (0: all)")
     p.add_argument("--knob", default="noise_correlation_s", help="a PlannerConfig or LoopConfig field")
     p.add_argument("--values", nargs="+", default=["0"])
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="other PlannerConfig / LoopConfig fields, fixed for every row")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--conv-weights", default=None, help="another patch_conv file (default: the shipped one)")
@@ -60,6 +65,18 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/oracle_sweep/results.json")
     args = p.parse_args(argv)
     planner0, loop0 = plan_mod.PlannerConfig(), LoopConfig()
+    try:
+        for item in args.set:
+            field, _, text = item.partition("=")
+            if field in {f.name for f in dataclasses.fields(planner0)}:
+                planner0 = dataclasses.replace(planner0, **{field: parse_value(text, getattr(planner0, field))})
+            elif field in {f.name for f in dataclasses.fields(loop0)}:
+                loop0 = dataclasses.replace(loop0, **{field: parse_value(text, getattr(loop0, field))})
+            else:
+                raise ValueError(f"--set {item!r}: not a field of PlannerConfig or LoopConfig")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     target = next((c for c in (planner0, loop0) if args.knob in {f.name for f in dataclasses.fields(c)}), None)
     if target is None:
         print(f"error: --knob {args.knob!r} is not a field of PlannerConfig or LoopConfig", file=sys.stderr)
@@ -103,7 +120,7 @@ def main(argv=None) -> int:
                "wall_s": round(time.time() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)
-        out.write_text(json.dumps({"route": route.name, "episodes": args.episodes, "knob": args.knob,
+        out.write_text(json.dumps({"route": route.name, "episodes": args.episodes, "knob": args.knob, "set": args.set,
                                    "planner": "64 x 2 (paper) unless the knob says otherwise", "rows": rows},
                                   indent=1))
     return 0

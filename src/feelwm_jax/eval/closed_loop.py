@@ -71,6 +71,17 @@ class LoopConfig:
     baseline_speed: float = 0.6  # m/s of the reference-line follower
     lookahead: float = 1.2  # m: the reference-line follower's pursuit point
     straight_speed: float | None = None  # m/s of straight-to-goal; None: the planner's top speed
+    # Warm start: each replan's CEM mean starts at prior + keep x (previous plan shifted by its age - prior),
+    # one keep for all rates or one per rate (dx/dt, dy/dt, dpsi/dt): 1 keeps the previous plan, 0 restarts
+    # from the action prior (the paper names only the prior). A rate the score does not select random-walks
+    # under a full warm start (see README, the oracle's speed); keep < 1 pulls it back to the prior.
+    warm_start_keep: float | tuple[float, float, float] = 1.0
+
+    def __post_init__(self):
+        keep = np.broadcast_to(np.asarray(self.warm_start_keep, np.float64), (3,))
+        if np.any(keep < 0) or np.any(keep > 1):
+            raise ValueError(f"warm_start_keep must lie in [0, 1] (one value or one per rate), "
+                             f"got {self.warm_start_keep}")
 
 
 class LoopState(NamedTuple):
@@ -85,7 +96,18 @@ class LoopState(NamedTuple):
     key: jax.Array
 
 
-def _pose3(pose6):
+def endpoint_views(views: ViewRenderer, encoder, poses, actions) -> plan_mod.Rollout:
+    """Candidates' true endpoint views as tokens: poses [n, 3], actions [n, K, H, 4] -> Rollout(tokens [n, K,
+    N, E], None); ``views`` renders n K poses at once."""
+    n, k = actions.shape[:2]
+    ends = ctl.compose_pose_changes(jnp.repeat(poses[:, None], k, axis=1), actions)  # [n, K, 3]
+    rgb, depth = views.render(ends.reshape(n * k, 3))
+    tokens = encoder.encode(encoder.params, preprocess.rgbd(rgb, depth))
+    return plan_mod.Rollout(tokens.reshape(n, k, *tokens.shape[1:]), None)
+
+
+def pose3(pose6):
+    """(x, y, yaw) of env poses (x, y, z, roll, pitch, yaw) [..., 6]."""
     return jnp.stack([pose6[..., 0], pose6[..., 1], pose6[..., 5]], -1)
 
 
@@ -113,12 +135,13 @@ class ClosedLoop:
     goals: tokens [B, G, N, E] and positions [B, G, 2] per world (padded; ``n_goals`` [B] real ones).
     proprio_stats: (mean [C], std [C]) the models were trained with (the dataset manifest's).
     video_worlds: worlds whose camera frames go into the log (``rgb`` [steps, K, H, W, 3]).
+    context_frames: frames of context to keep when no model method sets it (default 1).
     ``params`` passed to ``step``/``run``: a tuple with one entry per method (None for the controllers).
     """
 
     def __init__(self, benv: BatchedEnv, encoder, methods: Sequence[Method], worlds: Sequence[int],
                  planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals,
-                 proprio_stats, video_worlds: Sequence[int] = ()):
+                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None):
         dt = benv.env.cfg.control_dt
         if len(methods) != len(worlds) or sum(worlds) != benv.num_worlds or min(worlds) < 1:
             raise ValueError(f"worlds per method {tuple(worlds)} must be positive and sum to the env's "
@@ -129,6 +152,10 @@ class ClosedLoop:
             raise ValueError("the plan's first replan_every steps must each last one control period "
                              f"({dt} s): {planner_cfg.step_durations_s}")
         self.context_frames = _context_shape(methods, encoder)
+        if context_frames is not None:  # controllers only, keeping a model's context (eval.candidate_fidelity)
+            if any(m.kind == "model" for m in methods) and context_frames != self.context_frames:
+                raise ValueError(f"context_frames {context_frames} != the models' {self.context_frames}")
+            self.context_frames = int(context_frames)
         self.benv, self.env, self.encoder = benv, benv.env, encoder
         self.methods, self.worlds = tuple(methods), tuple(int(w) for w in worlds)
         starts = np.concatenate([[0], np.cumsum(self.worlds)])
@@ -163,9 +190,9 @@ class ClosedLoop:
         proprio = (env_state.obs["proprio"] - self.prop_mean) / self.prop_std
         return tokens, proprio, rgb
 
-    def _fresh_context(self, tokens, proprio, pose3):
+    def _fresh_context(self, tokens, proprio, poses):
         rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)  # noqa: E731
-        return rep(tokens), rep(proprio), rep(pose3)
+        return rep(tokens), rep(proprio), rep(poses)
 
     def init(self, env_state: State, key) -> LoopState:
         """The loop state at the envs' current states (jitted: an eagerly built state would make the first
@@ -176,39 +203,37 @@ class ClosedLoop:
 
     def _init(self, env_state: State, key) -> LoopState:
         tokens, proprio, _ = self.observe(env_state)
-        ctx_t, ctx_p, ctx_pose = self._fresh_context(tokens, proprio, _pose3(env_state.obs["pose"]))
+        ctx_t, ctx_p, ctx_pose = self._fresh_context(tokens, proprio, pose3(env_state.obs["pose"]))
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
         return LoopState(env_state, ctx_t, ctx_p, ctx_pose, jnp.zeros(b, jnp.int32), rates,
                          jnp.zeros(b, jnp.int32), jnp.zeros((), jnp.int32), key)
 
-    def _replan_method(self, i: int, params, ls: LoopState, key, warm):
-        """New plan rates [n, H, 3] for method i's worlds."""
-        m, sl = self.methods[i], self.slices[i]
-        mcfg = m.model_cfg
+    def model_contexts(self, params, mcfg: ModelConfig, ls: LoopState, sl: slice = slice(None)):
+        """The planner's encoded context (``plan.ModelContext`` [n...]) of worlds ``sl`` for one model."""
         poses = ls.poses[sl]
         past = pose_change(poses[:, :-1], poses[:, 1:], xp=jnp)
         past = jnp.concatenate([past, jnp.full(past.shape[:-1] + (1,), self.env.cfg.control_dt)], -1)
         proprio = ls.proprio[sl] if mcfg.proprio_input else None
-        ctx = jax.vmap(lambda t, p, a: plan_mod.model_context(params, mcfg, t, p, a),
-                       in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
+        return jax.vmap(lambda t, p, a: plan_mod.model_context(params, mcfg, t, p, a),
+                        in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
+
+    def _replan_method(self, i: int, params, ls: LoopState, key, warm):
+        """New plan rates [n, H, 3] for method i's worlds."""
+        m, sl = self.methods[i], self.slices[i]
+        ctx = self.model_contexts(params, m.model_cfg, ls, sl)
         n = self.worlds[i]
         goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
         result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm[sl])
         return result.rates
 
     def _oracle_rollout(self, poses, actions):
-        """Candidates' true endpoint views as tokens: poses [n, 3], actions [n, K, H, 4] -> Rollout."""
-        n, k = actions.shape[:2]
-        ends = ctl.compose_pose_changes(jnp.repeat(poses[:, None], k, axis=1), actions)  # [n, K, 3]
-        rgb, depth = self.oracle_views.render(ends.reshape(n * k, 3))
-        tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
-        return plan_mod.Rollout(tokens.reshape(n, k, *tokens.shape[1:]), None)
+        return endpoint_views(self.oracle_views, self.encoder, poses, actions)
 
     def _replan_oracle(self, i: int, ls: LoopState, key, warm):
         sl, n = self.slices[i], self.worlds[i]
         goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
-        pose = _pose3(ls.env.obs["pose"][sl])
+        pose = pose3(ls.env.obs["pose"][sl])
         result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg,
                                      warm[sl])
         return result.rates
@@ -219,7 +244,8 @@ class ClosedLoop:
         dt = self.env.cfg.control_dt
         shifted = jax.vmap(lambda r, age: plan_mod.shift_plan(r, self.pcfg, age * dt))(ls.plan_rates, ls.plan_step)
         prior = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, shifted.dtype), shifted.shape)
-        warm = jnp.where(new_ep[:, None, None], prior, shifted)
+        keep = jnp.broadcast_to(jnp.asarray(self.cfg.warm_start_keep, shifted.dtype), (3,))
+        warm = jnp.where(new_ep[:, None, None], prior, prior + keep * (shifted - prior))
         rates = ls.plan_rates
         keys = jax.random.split(key, len(self.methods))
         for i, m in enumerate(self.methods):
@@ -252,7 +278,7 @@ class ClosedLoop:
         # otherwise the newest context frame stands in (and is not used).
         tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state)[:2],
                                        lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
-        fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, _pose3(state.obs["pose"]))
+        fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, pose3(state.obs["pose"]))
         sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
@@ -278,11 +304,11 @@ class ClosedLoop:
         state = jax.vmap(env.step)(state, action)
         tokens, proprio, rgb = self.observe(state)
         push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
-        pose3 = _pose3(state.obs["pose"])
+        xy_yaw = pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
                                                                 self.cfg.pass_corridor))(
-            ls.goal_index, pose3[:, :2], self.goal_xy, self.n_goals)
-        ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, pose3),
+            ls.goal_index, xy_yaw[:, :2], self.goal_xy, self.n_goals)
+        ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, xy_yaw),
                        goal_index, rates, plan_step + 1, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
