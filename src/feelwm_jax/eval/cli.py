@@ -1,5 +1,5 @@
 """``feelwm eval closed-loop`` (and the protocol flags it shares with ``experiments/closed_loop.py``),
-``feelwm bench goal-signal`` and ``feelwm fit-encoder``."""
+``feelwm eval fidelity``, ``feelwm bench goal-signal`` and ``feelwm fit-encoder``."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def cmd_eval_closed_loop(args) -> int:
         return 2
     methods, params = [], []
     for c, m in zip(args.ckpt, models, strict=True):
-        label = Path(c).name if not (Path(c) / "meta.json").exists() else Path(c).parent.parent.name
+        label = _checkpoint_label(c)
         lambdas = args.lambda_fail if m.model_cfg.physical_heads else [0.0]
         for lam in lambdas:
             name = f"{label} ({m.model_cfg.variant})" + (f" lambda={lam:g}" if m.model_cfg.physical_heads else "")
@@ -68,6 +68,40 @@ def cmd_eval_closed_loop(args) -> int:
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
+    return 0
+
+
+def _checkpoint_label(path) -> str:
+    """A run folder's name, or the run of a checkpoint folder (RUN/checkpoints/step_N)."""
+    return Path(path).name if not (Path(path) / "meta.json").exists() else Path(path).parent.parent.name
+
+
+def cmd_eval_fidelity(args) -> int:
+    from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig
+    from feelwm_jax.eval.fidelity_report import evaluate_fidelity
+    from feelwm_jax.eval.models import load_model
+    from feelwm_jax.eval.pipeline import planner_for
+
+    try:
+        ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
+                                          snapshot_every_s=args.snapshot_every, seed=args.seed + 1)
+        if args.batches < 1 or args.batch_size < 2:
+            raise ValueError("--batches must be >= 1 and --batch-size >= 2 (the shuffle gap pairs samples)")
+        models = {}
+        for c in args.ckpt:
+            m = load_model(c, args.dataset)
+            name = f"{_checkpoint_label(c)} ({m.model_cfg.variant})"
+            if name in models:
+                name = f"{name} #{len(models)}"
+            models[name] = m
+        pcfg = planner_for(next(iter(models.values())).model_cfg, args.candidates, 1)
+        result = evaluate_fidelity(models, routes_for(args.route, args.until_goal), args.out, pcfg, ranking,
+                                   batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
+                                   seed=args.seed)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": args.out, "targets_met": result["targets_met"]}))
     return 0
 
 
@@ -164,6 +198,24 @@ def register(sub) -> None:
     c.add_argument("--out", required=True, help="report folder (report.md, metrics.json, figures, video)")
     add_protocol_args(c, candidates=64, iterations=2, episodes=10)
     c.set_defaults(func=cmd_eval_closed_loop)
+    f = esub.add_parser("fidelity", help="does a world model predict what its actions do, and rank the planner's "
+                        "candidates as the world does? (held-out loss vs copy baseline, action-shuffle gap, "
+                        "candidate-ranking Spearman and risk AUC on simulator states)")
+    f.add_argument("--ckpt", nargs="+", required=True, help="checkpoint or training run folders (one encoder)")
+    f.add_argument("--dataset", default=None, help="their dataset (default: the one recorded in the checkpoint)")
+    f.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
+    f.add_argument("--until-goal", type=int, default=None, help="only each route's section up to this route goal")
+    f.add_argument("--out", required=True, help="folder: fidelity.json, fidelity_loss.png, fidelity_ranking.png")
+    f.add_argument("--batches", type=int, default=16, help="held-out batches for the offline half")
+    f.add_argument("--batch-size", type=int, default=16)
+    f.add_argument("--candidates", type=int, default=64, help="candidates per state (the planner's first CEM "
+                   "iteration)")
+    f.add_argument("--worlds", type=int, default=8, help="reference-follower drives per route")
+    f.add_argument("--snapshots", type=int, default=4, help="states taken per drive")
+    f.add_argument("--snapshot-every", type=float, default=4.0, help="s of driving between states")
+    f.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
+    f.add_argument("--seed", type=int, default=0)
+    f.set_defaults(func=cmd_eval_fidelity)
 
 
 def register_bench(bench_sub) -> None:

@@ -1,0 +1,233 @@
+"""Candidate-ranking fidelity: does a world model rank the planner's candidates the way the world does?
+
+The number that decides planning. From held-out simulator states (the privileged reference follower drives
+each route from perturbed starts; every ``snapshot_every_s`` its worlds' states, with the context the
+closed loop would hold, are taken), the planner's first CEM iteration is drawn (K candidates from the
+action prior). For each candidate:
+
+* the predicted endpoint goal similarity (the model's rollout against the loop's current goal image) vs
+  the true one: the view rendered at the candidate's kinematic endpoint, as the true-view oracle scores it;
+* the predicted failure risk (the score's r_fail: mean over the rollout) vs what the simulator gives when
+  the candidate is actually driven from that state (the physics of every candidate at once, as worlds).
+
+Reported per route and model: the Spearman correlation of predicted and true similarity over each state's
+candidates (averaged over states), how many of the true top-10 % the predicted top-10 % holds, and the ROC
+AUC of predicted risk for failing vs safe candidates (None when one class is missing, with the counts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from feelwm_jax import plan as plan_mod
+from feelwm_jax.eval import say
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, LoopState, Method, endpoint_views, pose3
+from feelwm_jax.eval.episodes import start_poses
+from feelwm_jax.metrics import roc_auc, spearman
+from feelwm_jax.sim import control as ctl
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv, State
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.views import ViewRenderer
+from feelwm_jax.sim.world import build_world, with_routes
+
+
+@dataclass(frozen=True)
+class CandidateFidelityConfig:
+    worlds: int = 8  # reference-follower drives per route (perturbed starts, as the closed loop's episodes)
+    snapshots: int = 4  # states taken per drive
+    snapshot_every_s: float = 4.0  # s of driving before each state (the first after one interval)
+    start_lateral_m: float = 0.3
+    start_yaw_rad: float = 0.1
+    seed: int = 1  # the closed loop's episodes use seed 0: these states are not its starts
+
+    def __post_init__(self):
+        if self.worlds < 1 or self.snapshots < 1 or self.snapshot_every_s <= 0:
+            raise ValueError(f"worlds and snapshots must be >= 1 and snapshot_every_s > 0, got {self}")
+
+
+def first_iteration_rates(key, pcfg: plan_mod.PlannerConfig, n: int) -> jax.Array:
+    """[n, K, H, 3] candidate rates as the CEM's first iteration draws them from the action prior."""
+    noise = jax.vmap(lambda k: plan_mod.sampling_noise(k, pcfg)[0])(jax.random.split(key, n))
+    mean, std = jnp.asarray(pcfg.prior_mean), jnp.asarray(pcfg.prior_std)
+    return jnp.clip(mean + std * noise, jnp.asarray(pcfg.rate_low), jnp.asarray(pcfg.rate_high))
+
+
+def control_actions(rates, pcfg: plan_mod.PlannerConfig, control_dt: float) -> jax.Array:
+    """Rates [..., H, 3] -> the per-control-step pose-change actions [..., S, 4] that execute the whole plan."""
+    ends = np.cumsum(pcfg.step_durations_s)
+    steps = int(round(ends[-1] / control_dt))
+    idx = np.minimum(np.searchsorted(ends, (np.arange(steps) + 0.5) * control_dt, side="right"), len(ends) - 1)
+    r = rates[..., idx, :] * control_dt
+    return jnp.concatenate([r, jnp.full(r.shape[:-1] + (1,), control_dt, r.dtype)], -1)
+
+
+# What carries a world's physical state from one step to the next (``RoughTerrainEnv.reset_done`` selects the
+# same fields): the rest of MJX's Data is recomputed by the next step.
+_DATA_STATE = ("qpos", "qvel", "ctrl", "time", "qacc_warmstart", "act")
+
+
+def replicate_states(base: State, states: State, k: int) -> State:
+    """Each of n worlds' states k times, in the Data of an env built for n k worlds (``base``: any of its
+    states; Warp sizes its Data by the world count, so a plain ``jnp.repeat`` of the Data would not step)."""
+    rep = lambda x: jnp.repeat(x, k, axis=0)  # noqa: E731
+    data = base.data.replace(**{f: rep(getattr(states.data, f)) for f in _DATA_STATE})
+    return State(data, *(jax.tree.map(rep, x) for x in (states.obs, states.reward, states.done, states.metrics,
+                                                         states.info)))
+
+
+def drive_candidates(env: RoughTerrainEnv, base: State, states: State, actions) -> tuple[jax.Array, jax.Array]:
+    """Physics of every candidate: states [n] (env States), actions [n, K, S, 4] -> (failed [n, K]: the episode
+    ended in a failure before the plan's end, a world that ends otherwise counts as safe; end [n, K, 3]: the
+    pose (x, y, yaw) where it ended or the plan did). ``env`` and ``base`` hold n K worlds
+    (``replicate_states``)."""
+    n, k = actions.shape[:2]
+
+    def body(carry, a):
+        st, ended, failed, end = carry
+        st = jax.vmap(env.step)(st, a)
+        newly = st.done & ~ended
+        end = jnp.where(ended[:, None], end, pose3(st.obs["pose"]))  # frozen at the step that ended it
+        return (st, ended | st.done, failed | (newly & jnp.any(st.info["failed"], -1)), end), None
+
+    flat = jnp.moveaxis(actions.reshape(n * k, *actions.shape[2:]), 1, 0)  # [S, n K, 4]
+    zeros = jnp.zeros(n * k, bool)
+    rep = replicate_states(base, states, k)
+    (_, _, failed, end), _ = jax.lax.scan(body, (rep, zeros, zeros, pose3(rep.obs["pose"])), flat)
+    return failed.reshape(n, k), end.reshape(n, k, 3)
+
+
+class _Route:
+    """One route's reference drives, goal images, renderer and jitted pieces."""
+
+    def __init__(self, route, goals, encoder, proprio_stats, pcfg, context_frames: int,
+                 cfg: CandidateFidelityConfig, env_cfg: EnvConfig | None):
+        self.route, self.cfg, self.pcfg = as_route(route), cfg, pcfg
+        drive_s = cfg.snapshots * cfg.snapshot_every_s + 10 * sum(pcfg.step_durations_s)  # no timeout meanwhile
+        ecfg = dataclasses.replace(env_cfg or EnvConfig(), start=self.route.name, start_mode="route_start",
+                                   episode_seconds=float(drive_s))
+        world = with_routes(build_world(ecfg.world, ecfg.terrain_seed, ecfg.robot), self.route)
+        self.env = RoughTerrainEnv(ecfg, num_worlds=cfg.worlds, world=world)
+        benv = BatchedEnv(self.env)
+        starts = start_poses(self.route, cfg.worlds, cfg.seed, cfg.start_lateral_m, cfg.start_yaw_rad)
+        rid = self.env.route_names.index(self.route.name)
+        self.state0 = benv.reset_at(jax.random.split(jax.random.key(cfg.seed), cfg.worlds), jnp.asarray(starts),
+                                    jnp.full(cfg.worlds, rid, jnp.int32))
+        tokens = goals.tokens(encoder)
+        g = len(goals.xy)
+        self.loop = ClosedLoop(benv, encoder, [Method("Reference follower", "reference")], [cfg.worlds], pcfg,
+                               LoopConfig(), np.broadcast_to(tokens, (cfg.worlds,) + tokens.shape),
+                               np.broadcast_to(goals.xy, (cfg.worlds, g, 2)), np.full(cfg.worlds, g), proprio_stats,
+                               context_frames=context_frames)
+        self.run = self.loop.make_run(int(round(cfg.snapshot_every_s / ecfg.control_dt)))
+        nk = cfg.worlds * pcfg.num_candidates
+        self.views = ViewRenderer(self.env, nk)
+        self.physics = RoughTerrainEnv(ecfg, num_worlds=nk, world=world)  # one world per candidate
+        self.physics_base = BatchedEnv(self.physics).reset_at(
+            jax.random.split(jax.random.key(cfg.seed), nk), jnp.asarray(np.repeat(starts, pcfg.num_candidates, 0)),
+            jnp.full(nk, rid, jnp.int32))
+        self.encoder = encoder
+        self.truth = jax.jit(self._truth)
+
+    def _truth(self, ls: LoopState, actions, rates):
+        """Every world's candidates [n, K]: true endpoint similarity, physics failure, and how far the physics
+        ended from the kinematic endpoint (m; the controller's tracking over the plan)."""
+        goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        pose = pose3(ls.env.obs["pose"])
+        views = endpoint_views(self.views, self.encoder, pose, actions)
+        sim = jax.vmap(lambda f, g: plan_mod.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
+        failed, end = drive_candidates(self.physics, self.physics_base, ls.env,
+                                       control_actions(rates, self.pcfg, self.env.cfg.control_dt))
+        kin = ctl.compose_pose_changes(jnp.repeat(pose[:, None], actions.shape[1], axis=1), actions)
+        return sim, failed, jnp.linalg.norm(end[..., :2] - kin[..., :2], axis=-1)
+
+
+def _predictor(loop: ClosedLoop, mcfg, pcfg):
+    def predict(params, ls: LoopState, actions):
+        ctx = loop.model_contexts(params, mcfg, ls)
+        out = jax.vmap(plan_mod.world_model_rollout(params, mcfg))(ctx, actions)
+        goal = loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        sim = jax.vmap(lambda f, g: plan_mod.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
+        risk = None if out.risk is None else jnp.mean(out.risk, -1)
+        return sim, risk
+
+    return jax.jit(predict)
+
+
+def _mean(x) -> float | None:
+    return float(np.mean(x)) if np.size(x) else None
+
+
+def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: float = 0.1) -> dict:
+    """Spearman per state and the overlap of the predicted and true elite sets: [S, K] arrays."""
+    rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
+    m = max(1, int(round(elite_fraction * pred_sim.shape[1])))
+    overlap = [len(set(np.argsort(-p)[:m]) & set(np.argsort(-t)[:m])) / m
+               for p, t in zip(pred_sim, true_sim, strict=True)]
+    finite = rho[np.isfinite(rho)]
+    return {"spearman": float(finite.mean()) if finite.size else None,
+            "spearman_median": float(np.median(finite)) if finite.size else None,
+            "spearman_per_state": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
+            "elite_overlap": float(np.mean(overlap)), "elite_overlap_chance": m / pred_sim.shape[1]}
+
+
+def risk_summary(pred_risk: np.ndarray | None, failed: np.ndarray) -> dict:
+    counts = {"failing": int(failed.sum()), "safe": int((~failed).sum())}
+    if pred_risk is None:
+        return {"risk_auc": None, "risk_counts": counts}
+    auc = roc_auc(failed.ravel(), pred_risk.ravel())
+    return {"risk_auc": None if not np.isfinite(auc) else auc, "risk_counts": counts}
+
+
+def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats, pcfg: plan_mod.PlannerConfig,
+                       cfg: CandidateFidelityConfig = CandidateFidelityConfig(), env_cfg: EnvConfig | None = None,
+                       log=say) -> dict:
+    """Ranking fidelity of every model in ``models`` (name -> (params, ModelConfig)) on each route
+    (``goals``: route name -> GoalSet, as the closed loop records them). Returns {route: {"states",
+    "true_spread", "failure_rate", "models": {name: ranking_summary | risk_summary}}}."""
+    frames = {m.context_frames for _, m in models.values()}
+    if len(frames) != 1:
+        raise ValueError(f"the models disagree on context frames: {sorted(frames)}")
+    context_frames = frames.pop()
+    out = {}
+    for route in routes:
+        t0 = time.perf_counter()
+        r = _Route(route, goals[as_route(route).name], encoder, proprio_stats, pcfg, context_frames, cfg, env_cfg)
+        predictors = {name: _predictor(r.loop, mcfg, pcfg) for name, (_, mcfg) in models.items()}
+        ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
+        key = jax.random.key(cfg.seed + 2)
+        true_sim, failed, tracking, pred = [], [], [], {name: ([], []) for name in models}
+        for snap in range(cfg.snapshots):
+            ls, _ = r.run((None,), ls)
+            key, sub = jax.random.split(key)
+            rates = first_iteration_rates(sub, pcfg, cfg.worlds)
+            actions = plan_mod.to_actions(rates, pcfg)
+            sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
+            live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
+            true_sim.append(sim[live])
+            failed.append(fail[live])
+            tracking.append(gap[live][~fail[live]])
+            for name, (params, _) in models.items():
+                s, risk = jax.device_get(predictors[name](params, ls, actions))
+                pred[name][0].append(s[live])
+                pred[name][1].append(None if risk is None else risk[live])
+            log(f"[fidelity {r.route.name}] state {snap + 1}/{cfg.snapshots}: {int(live.sum())} worlds, "
+                f"{int(fail[live].sum())}/{fail[live].size} candidates fail in physics "
+                f"({time.perf_counter() - t0:.0f} s)")
+        ts, fl = np.concatenate(true_sim), np.concatenate(failed)
+        per_model = {}
+        for name, (sims, risks) in pred.items():
+            ps = np.concatenate(sims)
+            rk = None if risks[0] is None else np.concatenate(risks)
+            per_model[name] = {**ranking_summary(ps, ts, pcfg.elite_fraction), **risk_summary(rk, fl)}
+        out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates,
+                             "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,
+                             "failure_rate": float(fl.mean()) if fl.size else None,
+                             "physics_vs_kinematic_end_m": _mean(np.concatenate(tracking)), "models": per_model,
+                             "wall_s": round(time.perf_counter() - t0, 1)}
+    return out

@@ -1,0 +1,119 @@
+"""The fidelity benchmark's measurements: rank correlation, the candidate-ranking summary on toy rollouts with a
+known answer, and the candidate physics (each state's candidates driven as worlds of their own)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from feelwm_jax import encoders, plan
+from feelwm_jax.eval import candidate_fidelity as cf
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
+from feelwm_jax.metrics import ranks, roc_auc, spearman
+from feelwm_jax.sim.env import PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.routes import load_route, section
+from feelwm_jax.sim.world import build_world, with_routes
+
+
+def test_spearman_and_ranks():
+    x = np.arange(50.0)
+    assert spearman(x, x ** 3) == pytest.approx(1.0)
+    assert spearman(x, -np.exp(x / 10)) == pytest.approx(-1.0)
+    rng = np.random.default_rng(0)
+    assert abs(spearman(rng.normal(size=4000), rng.normal(size=4000))) < 0.05
+    assert np.isnan(spearman(x, np.ones_like(x)))
+    np.testing.assert_allclose(ranks([3.0, 1.0, 3.0, 2.0]), [3.5, 1.0, 3.5, 2.0])
+    assert roc_auc([0, 0, 1, 1], [0.1, 0.2, 0.3, 0.4]) == 1.0  # the AUC still ranks with ties counted half
+    assert roc_auc([0, 1], [0.5, 0.5]) == 0.5
+
+
+def _toy_rollout(kind):
+    """A rollout_fn whose endpoint tokens point more toward the goal the further a candidate drives ("known")
+    or at random ("random"). Goal: token direction e_0; other direction e_1."""
+
+    def rollout(ctx, actions):  # actions [K, H, 4]
+        dist = jnp.sum(actions[..., 0], -1)  # m driven forward
+        if kind == "known":
+            angle = jnp.pi / 2 * (1 - (dist - dist.min()) / (dist.max() - dist.min() + 1e-6))
+        else:
+            angle = jax.random.uniform(ctx, dist.shape, maxval=jnp.pi / 2)
+        tok = jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)[:, None, :]  # [K, 1, 2]
+        return plan.Rollout(tok, None)
+
+    return rollout
+
+
+def test_ranking_summary_on_toy_rollouts():
+    pcfg = plan.PlannerConfig()
+    rates = cf.first_iteration_rates(jax.random.key(0), pcfg, 6)  # [6, K, H, 3]
+    actions = plan.to_actions(rates, pcfg)
+    goal = jnp.asarray([[1.0, 0.0]])
+    true = np.stack([np.asarray(jnp.sum(a[..., 0], -1)) for a in actions])  # "truth": distance driven
+
+    def predicted(kind):
+        fn = _toy_rollout(kind)
+        return np.stack([np.asarray(plan.goal_score(fn(jax.random.key(i), a).final_tokens, goal))
+                         for i, a in enumerate(actions)])
+
+    known = cf.ranking_summary(predicted("known"), true)
+    assert known["spearman"] == pytest.approx(1.0, abs=1e-6) and known["elite_overlap"] == 1.0
+    rand = cf.ranking_summary(predicted("random"), true)
+    assert abs(rand["spearman"]) < 0.25, rand
+    assert len(rand["spearman_per_state"]) == 6
+    risk = cf.risk_summary(np.linspace(0, 1, 12).reshape(2, 6), np.arange(12).reshape(2, 6) >= 9)
+    assert risk["risk_auc"] == 1.0 and risk["risk_counts"] == {"failing": 3, "safe": 9}
+    assert cf.risk_summary(None, np.zeros((2, 6), bool))["risk_auc"] is None
+
+
+def test_control_actions_execute_the_plan_in_control_steps():
+    pcfg = plan.PlannerConfig()
+    rates = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (len(pcfg.step_durations_s), 3)), jnp.float32)
+    acts = cf.control_actions(rates, pcfg, 0.1)
+    assert acts.shape == (34, 4)
+    # The same total pose change as the plan's own steps (straight-line sums of rate x dt).
+    np.testing.assert_allclose(np.sum(acts[:, :3], 0), np.sum(plan.to_actions(rates, pcfg)[:, :3], 0), atol=1e-5)
+    np.testing.assert_allclose(acts[:, 3], 0.1)
+
+
+@pytest.fixture(scope="module")
+def park_candidates():
+    """Two reference-follower worlds on park's first stretch, 2 s in; K = 4 candidates per world driven in
+    physics: stand still, 0.5 m/s, 1 m/s, and 1 m/s again (a replica must repeat a replica)."""
+    route = section(load_route("park"), 1)
+    cfg = EnvConfig(start=route.name, start_mode="route_start", episode_seconds=30.0)
+    world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), route)
+    n, k = 2, 4
+    env = RoughTerrainEnv(cfg, num_worlds=n, world=world)
+    starts = np.asarray([[*route.reference[0], 0.0]] * n, np.float32)
+    starts[:, 2] = np.arctan2(route.reference[1][1] - route.reference[0][1],
+                              route.reference[1][0] - route.reference[0][0])
+    starts[1, 1] += 0.3
+    state = BatchedEnv(env).reset_at(jax.random.split(jax.random.key(0), n), jnp.asarray(starts),
+                                     jnp.zeros(n, jnp.int32))
+    enc = encoders.load("patch_dct", grid=2, dim=16)
+    zeros = np.zeros((n, 1) + (4, 16), np.float32)
+    stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
+    pcfg = plan.PlannerConfig(num_candidates=k, elite_fraction=0.5)
+    loop = ClosedLoop(BatchedEnv(env), enc, [Method("ref", "reference")], [n], pcfg, LoopConfig(), zeros,
+                      np.asarray([[route.goals[-1]]] * n, np.float32), np.ones(n), stats, context_frames=2)
+    ls = loop.init(state, jax.random.key(1))
+    ls, _ = loop.make_run(20)((None,), ls)
+    physics = RoughTerrainEnv(cfg, num_worlds=n * k, world=world)
+    base = BatchedEnv(physics).reset_at(jax.random.split(jax.random.key(0), n * k),
+                                        jnp.asarray(np.repeat(starts, k, 0)), jnp.zeros(n * k, jnp.int32))
+    speeds = jnp.asarray([0.0, 0.5, 1.0, 1.0])
+    rates = jnp.zeros((n, k, len(pcfg.step_durations_s), 3)).at[..., 0].set(speeds[None, :, None])
+    failed, end = jax.jit(cf.drive_candidates, static_argnums=0)(physics, base, ls.env,
+                                                                  cf.control_actions(rates, pcfg, 0.1))
+    return ls, np.asarray(failed), np.asarray(end)
+
+
+def test_candidates_are_driven_from_each_worlds_state(park_candidates):
+    ls, failed, end = park_candidates
+    start = np.asarray(ls.env.obs["pose"])[:, [0, 1, 5]]
+    assert not failed.any()
+    moved = np.linalg.norm(end[..., :2] - start[:, None, :2], axis=-1)  # [n, K]
+    assert (moved[:, 0] < 0.3).all(), moved  # standing still (it may roll a little)
+    assert ((moved[:, 2] > 2.0) & (moved[:, 2] > moved[:, 1] + 0.8) & (moved[:, 1] > moved[:, 0] + 0.8)).all(), moved
+    np.testing.assert_allclose(end[:, 2], end[:, 3], atol=1e-4)  # replicas of one state drive alike
+    assert np.linalg.norm(end[0, 0, :2] - end[1, 0, :2]) > 0.2  # and each world's candidates start from its own
