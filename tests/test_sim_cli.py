@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from feelwm_jax.cli import main
 
@@ -53,3 +54,17 @@ def test_exploratory_actions_are_finite_and_within_limits():
     speeds = np.array(speeds)
     assert speeds.max() <= 1.0 + 1e-5 and speeds.std() > 0.01  # varied, within the Husky's 1 m/s
     assert np.abs(np.diff(speeds, axis=0)).max() < 0.5  # smooth commands
+    # "plan" segments cover the planner's sampling range: reversing, full speed, fast turns.
+    plan_only = ExploreConfig(mode_probs=(0.0, 0.0, 0.0, 1.0), segment_seconds=(0.5, 1.0))
+    act = jax.jit(jax.vmap(lambda p, s: explore_action(env, plan_only, p, s)))
+    pstate = init_policy_batch(jax.random.key(2), 3)
+    acts = []
+    for _ in range(80):
+        a, pstate = act(pstate, state)
+        acts.append(np.asarray(a))
+    acts = np.array(acts)  # [steps, worlds, 4]
+    v, w = acts[..., 0] / 0.1, acts[..., 2] / 0.1
+    assert v.min() < -0.05 and v.max() > 0.8 and np.abs(w).max() > 0.6 and np.abs(w).max() <= 1.0 + 1e-5
+    assert np.abs(np.diff(v, axis=0)).max() < 0.5
+    with pytest.raises(ValueError, match="mode_probs"):
+        ExploreConfig(mode_probs=(0.5, 0.5, 0.0))

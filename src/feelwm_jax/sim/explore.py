@@ -2,9 +2,12 @@
 
 The policy drives in segments of a few seconds. Most segments follow the route's safe reference line at a
 moderate speed; "risky" segments head straight for the next goal at full speed, which is exactly where the
-hazards lie (rock fields, the side slope, the ditch); "wander" segments steer off at random. Within a
-segment speed and heading drift smoothly (Ornstein-Uhlenbeck), so commands are smooth but varied. The
-failure rate this gives is measured by ``feelwm sim`` (see benchmarks/README.md).
+hazards lie (rock fields, the side slope, the ditch); "wander" segments steer off at random; "plan"
+segments drive open loop with the rates the planner samples (forward speed -0.2 .. 1 m/s, yaw rate
+-1 .. 1 rad/s), so that a world model sees what the candidates it must rank do, reversing and turning on
+the spot included. Within a segment speed and heading (or yaw rate) drift smoothly (Ornstein-Uhlenbeck),
+so commands are smooth but varied. The failure rate this gives is measured by ``feelwm sim`` (see
+benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -17,12 +20,12 @@ import jax.numpy as jnp
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, RoughTerrainEnv, State
 
-MODES = ("follow", "risky", "wander")
+MODES = ("follow", "risky", "wander", "plan")
 
 
 @dataclass(frozen=True)
 class ExploreConfig:
-    mode_probs: tuple[float, float, float] = (0.35, 0.5, 0.15)  # follow, risky, wander
+    mode_probs: tuple[float, ...] = (0.3, 0.35, 0.1, 0.25)  # follow, risky, wander, plan (MODES)
     segment_seconds: tuple[float, float] = (2.0, 6.0)
     speed_range: tuple[float, float] = (0.3, 0.9)  # follow / wander target speeds
     risky_speed: float = 1.0
@@ -30,30 +33,47 @@ class ExploreConfig:
     heading_noise: float = 0.3  # rad, stationary std of the heading offset (follow / risky)
     wander_noise: float = 1.0  # rad, ... while wandering
     noise_tau: float = 1.5  # s, correlation time of the speed and heading drift
+    plan_speed_range: tuple[float, float] = (-0.2, 1.0)  # m/s: the planner's rate limits (plan.PlannerConfig)
+    plan_yaw_rate: float = 1.0  # rad/s: ... and its yaw-rate limit
+
+    def __post_init__(self):
+        if len(self.mode_probs) != len(MODES) or min(self.mode_probs) < 0 or abs(sum(self.mode_probs) - 1) > 1e-6:
+            raise ValueError(f"mode_probs must give {len(MODES)} probabilities ({', '.join(MODES)}) summing to 1, "
+                             f"got {self.mode_probs}")
 
 
 def init_policy(key) -> dict:
     """Per-world policy state (vmap over keys)."""
     return {"key": key, "mode": jnp.zeros((), jnp.int32), "timer": jnp.zeros(()), "speed": jnp.full((), 0.5),
-            "heading": jnp.zeros(()), "speed_target": jnp.full((), 0.5)}
+            "heading": jnp.zeros(()), "speed_target": jnp.full((), 0.5), "yaw_rate": jnp.zeros(()),
+            "yaw_rate_target": jnp.zeros(())}
 
 
 def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state: State):
     """One world's next action (dx, dy, dpsi, dt) and policy state."""
     dt = env.cfg.control_dt
-    key, k_mode, k_len, k_speed, k_h, k_s = jax.random.split(pstate["key"], 6)
+    key, k_mode, k_len, k_speed, k_h, k_s, k_pv, k_pw, k_w = jax.random.split(pstate["key"], 9)
     new_segment = (pstate["timer"] <= 0.0) | (state.info["time"] <= 0.0)  # timer ran out, or a new episode
-    mode = jnp.where(new_segment, jax.random.choice(k_mode, 3, p=jnp.asarray(cfg.mode_probs)), pstate["mode"])
+    mode = jnp.where(new_segment, jax.random.choice(k_mode, len(MODES), p=jnp.asarray(cfg.mode_probs)),
+                     pstate["mode"])
+    plan = mode == MODES.index("plan")
     timer = jnp.where(new_segment, jax.random.uniform(k_len, (), minval=cfg.segment_seconds[0],
                                                       maxval=cfg.segment_seconds[1]), pstate["timer"]) - dt
     target = jax.random.uniform(k_speed, (), minval=cfg.speed_range[0], maxval=cfg.speed_range[1])
-    speed_target = jnp.where(new_segment, jnp.where(mode == 1, cfg.risky_speed, target), pstate["speed_target"])
-    # Ornstein-Uhlenbeck drift of speed and heading offset.
+    plan_target = jax.random.uniform(k_pv, (), minval=cfg.plan_speed_range[0], maxval=cfg.plan_speed_range[1])
+    target = jnp.where(mode == 1, cfg.risky_speed, jnp.where(plan, plan_target, target))
+    speed_target = jnp.where(new_segment, target, pstate["speed_target"])
+    yaw_rate_target = jnp.where(new_segment, jax.random.uniform(k_pw, (), minval=-cfg.plan_yaw_rate,
+                                                                maxval=cfg.plan_yaw_rate), pstate["yaw_rate_target"])
+    # Ornstein-Uhlenbeck drift of speed and heading offset (plan segments: of speed and yaw rate).
     a = dt / cfg.noise_tau
     sigma = jnp.where(mode == 2, cfg.wander_noise, cfg.heading_noise)
     heading = pstate["heading"] * (1 - a) + sigma * jnp.sqrt(2 * a) * jax.random.normal(k_h)
     speed = pstate["speed"] + (speed_target - pstate["speed"]) * a * 2 + 0.1 * jnp.sqrt(a) * jax.random.normal(k_s)
-    speed = jnp.clip(speed, 0.1, env.cfg.control.v_max)
+    speed = jnp.clip(speed, jnp.where(plan, cfg.plan_speed_range[0], 0.1), env.cfg.control.v_max)
+    yaw_rate = pstate["yaw_rate"] + (yaw_rate_target - pstate["yaw_rate"]) * a * 2 \
+        + 0.2 * jnp.sqrt(a) * jax.random.normal(k_w)
+    yaw_rate = jnp.clip(yaw_rate, -cfg.plan_yaw_rate, cfg.plan_yaw_rate)
 
     pose = state.obs["pose"]
     xy, yaw = pose[:2], pose[5]
@@ -70,9 +90,10 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     c, s = jnp.cos(heading), jnp.sin(heading)
     target_xy = xy + jnp.stack([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]])
     v, omega = ctl.pursue_point(xy, yaw, target_xy, speed, env.cfg.control)
+    v, omega = jnp.where(plan, speed, v), jnp.where(plan, yaw_rate, omega)  # plan: open loop
     action = ctl.twist_to_pose_change(v, omega, jnp.asarray(dt))
     new = {"key": key, "mode": mode, "timer": timer, "speed": speed, "heading": heading,
-           "speed_target": speed_target}
+           "speed_target": speed_target, "yaw_rate": yaw_rate, "yaw_rate_target": yaw_rate_target}
     return action, new
 
 
