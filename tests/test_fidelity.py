@@ -117,3 +117,28 @@ def test_candidates_are_driven_from_each_worlds_state(park_candidates):
     assert ((moved[:, 2] > 2.0) & (moved[:, 2] > moved[:, 1] + 0.8) & (moved[:, 1] > moved[:, 0] + 0.8)).all(), moved
     np.testing.assert_allclose(end[:, 2], end[:, 3], atol=1e-4)  # replicas of one state drive alike
     assert np.linalg.norm(end[0, 0, :2] - end[1, 0, :2]) > 0.2  # and each world's candidates start from its own
+
+
+def test_fidelity_cli_refuses_bad_input(tmp_path, capsys):
+    from feelwm_jax.cli import main
+
+    assert main(["eval", "fidelity", "--ckpt", str(tmp_path), "--out", str(tmp_path / "o"), "--batch-size", "1"]) == 2
+    assert "--batch-size >= 2" in capsys.readouterr().err
+    assert main(["eval", "fidelity", "--ckpt", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["eval", "fidelity", "--ckpt", str(tmp_path), "--out", str(tmp_path / "o"), "--worlds", "0"]) == 2
+    assert "worlds and snapshots" in capsys.readouterr().err
+
+
+def test_fidelity_targets_are_judged_per_checkpoint():
+    from feelwm_jax.eval.fidelity_report import targets_met
+
+    offline = {"a": {"visual": 1.0, "visual_shuffled": 1.5, "copy_ratio_at_1s": 0.6},
+               "b": {"visual": 1.0, "visual_shuffled": 1.1, "copy_ratio_at_1s": None}}
+    ranking = {"park": {"models": {"a": {"spearman": 0.7, "risk_auc": 0.8}, "b": {"spearman": 0.9, "risk_auc": None}}},
+               "hill": {"models": {"a": {"spearman": 0.65, "risk_auc": 0.7}, "b": {"spearman": 0.5, "risk_auc": None}}}}
+    met = targets_met(offline, ranking)
+    assert met["a"]["copy_ratio_at_1s"] == (0.6, True) and met["a"]["shuffle_gap"][1]
+    assert met["a"]["spearman_worst_route"] == (0.65, True) and met["a"]["risk_auc_mean"] == (0.75, True)
+    assert not met["b"]["copy_ratio_at_1s"][1] and not met["b"]["shuffle_gap"][1]
+    assert met["b"]["spearman_worst_route"] == (0.5, False) and met["b"]["risk_auc_mean"] == (None, False)

@@ -33,25 +33,37 @@ import numpy as np
 PARTS = ("physics", "rendering", "encoding", "planning")
 
 
+def bench_encoder(mcfg):
+    """The encoder the closed loop uses on a CPU (``encoders.DEFAULT_CPU``), or ``patch_dct`` at the preset's
+    size when the shipped weights' 4 x 4 x 64 tokens do not fit it."""
+    from feelwm_jax import encoders
+
+    enc = encoders.load(encoders.DEFAULT_CPU)
+    if (enc.spec.tokens_per_frame, enc.spec.token_dim) != (mcfg.num_tokens, mcfg.token_dim):
+        enc = encoders.load("patch_dct", **encoders.options_for(mcfg))
+    return enc
+
+
 def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: str = "forest"):
     """Env, loop, parameters and start state for B worlds, as ``eval closed-loop`` would bind them."""
     import jax
     import jax.numpy as jnp
 
-    from feelwm_jax import encoders, model, plan
+    from feelwm_jax import model, plan
     from feelwm_jax.config import get_preset
     from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
-    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+    from feelwm_jax.sim.env import PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
 
-    mcfg = dataclasses.replace(get_preset(preset).model, proprio_channels=21)
+    c = len(PROPRIO_CHANNELS)
+    mcfg = dataclasses.replace(get_preset(preset).model, proprio_channels=c)
     params = model.init_params(jax.random.key(0), mcfg)
-    enc = encoders.load("patch_dct", **encoders.options_for(mcfg))
+    enc = bench_encoder(mcfg)
     env = RoughTerrainEnv(EnvConfig(start=route, start_mode="route_start"), num_worlds=worlds)
     benv = BatchedEnv(env)
     pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=candidates, iterations=iterations)
     goal_xy = jnp.asarray(np.array(env.world.routes[route].goals, np.float32))[None].repeat(worlds, 0)
     n_goals = jnp.full(worlds, goal_xy.shape[1])
-    stats = (np.zeros(21, np.float32), np.ones(21, np.float32))
+    stats = (np.zeros(c, np.float32), np.ones(c, np.float32))
     methods = [Method("wm", "model", mcfg, 1.0)]
     state = benv.reset_keys(jax.random.key(0))
     zeros = jnp.zeros((worlds, goal_xy.shape[1], mcfg.num_tokens, mcfg.token_dim))
@@ -182,7 +194,8 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
     for r in rows:
         r.pop("_fixed_s", None)
     config = {
-        "preset": preset, "encoder": "patch_dct", "tokens": mcfg.num_tokens, "token_dim": mcfg.token_dim,
+        "preset": preset, "encoder": bench_encoder(mcfg).spec.name, "tokens": mcfg.num_tokens,
+        "token_dim": mcfg.token_dim,
         "width": mcfg.width, "depth": mcfg.depth, "context_frames": mcfg.context_frames,
         "candidates": candidates, "iterations": iterations, "horizon": len(pcfg.step_durations_s),
         "replan_every": LoopConfig().replan_every, "steps": steps, "reps": reps, "part_reps": part_reps,
