@@ -4,6 +4,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 from safetensors.numpy import load_file
 
 from feelwm_jax.cli import main
@@ -93,3 +94,17 @@ def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
     assert out["failure_auc_counts"] == {"unsafe": 32, "safe": 224, "batches": 8}  # 16 unsafe per batch from 6 on
     none = _evaluate(eval_step, None, RareFailures(), 1.0, 2, physical=True, max_batches=4)
     assert none["failure_auc"] is None and none["failure_auc_counts"] == {"unsafe": 0, "safe": 128, "batches": 4}
+
+
+def test_train_model_overrides_reach_the_config():
+    import argparse
+
+    from feelwm_jax.cli import _build_config
+
+    ns = argparse.Namespace(preset="tiny", variant="full", batch_size=None, seed=None,
+                            model=["residual_tokens=false", "head_coupling=joint", "depth=3"])
+    m = _build_config(ns).model
+    assert (m.residual_tokens, m.head_coupling, m.depth) == (False, "joint", 3)
+    for bad in (["residual_tokens=maybe"], ["nope=1"], ["depth"], ["proprio_conv=1"], ["head_coupling=mixed"]):
+        with pytest.raises(SystemExit, match="error: --model"):
+            _build_config(argparse.Namespace(**{**vars(ns), "model": bad}))

@@ -12,6 +12,26 @@ from pathlib import Path
 import numpy as np
 
 
+def _override(cfg, item: str):
+    """``cfg`` with one scalar field set from ``FIELD=VALUE`` (bool: true/false; int, float, str)."""
+    name, sep, text = item.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    current = getattr(cfg, name, None)
+    if not sep or name not in fields or isinstance(current, tuple):
+        scalars = sorted(n for n in fields if not isinstance(getattr(cfg, n), tuple))
+        raise SystemExit(f"error: --model {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(scalars)}")
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"{text!r} is not true or false")
+            value = text.lower() in ("true", "1")
+        else:
+            value = type(current)(text)
+        return dataclasses.replace(cfg, **{name: value})
+    except ValueError as e:
+        raise SystemExit(f"error: --model {item!r}: {e}") from e
+
+
 def _build_config(args):
     from feelwm_jax.config import get_preset
 
@@ -22,6 +42,8 @@ def _build_config(args):
         train = dataclasses.replace(train, batch_size=args.batch_size)
     if args.seed is not None:
         train = dataclasses.replace(train, seed=args.seed)
+    for item in getattr(args, "model", None) or []:
+        model = _override(model, item)
     if getattr(args, "dataset", None):
         # The proprio window's shape is the dataset's (the robot's sensors); the token shape must match the
         # encoder it was built with, which the dataset source checks.
@@ -210,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--checkpoint-every", type=int, default=500)
     t.add_argument("--eval-batches", type=int, default=4)
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="override ModelConfig fields of the preset, e.g. residual_tokens=false head_coupling=joint")
     t.set_defaults(func=cmd_train)
 
     c = sub.add_parser("config", help="print a preset's config and parameter count")
