@@ -195,3 +195,24 @@ def test_oracle_completes_a_short_park_section(tmp_path):
     (trace,) = res.traces
     assert trace.end == "arrived" and trace.metrics["success"], (trace.end, trace.metrics)
     assert res.methods[0]["kind"] == "oracle" and res.methods[0]["lambda_fail"] is None
+
+
+def test_warm_start_keeps_the_heading_plan_and_restarts_speed_from_the_prior():
+    from feelwm_jax.eval.closed_loop import warm_start
+
+    pcfg = plan.PlannerConfig()
+    h = len(pcfg.step_durations_s)
+    rates = jnp.broadcast_to(jnp.asarray([0.9, 0.01, 0.7]), (3, h, 3))
+    age, new_ep = jnp.asarray([4, 4, 4]), jnp.asarray([False, False, True])
+    inside = np.asarray(plan.shift_plan(rates[0], pcfg, 0.4) == rates[0])[:, 0]  # steps the old plan still covers
+    assert inside.sum() >= h - 2
+    default = np.asarray(warm_start(rates, age, new_ep, pcfg, LoopConfig().warm_start_keep, 0.1))
+    np.testing.assert_allclose(default[:2, :, 0], pcfg.prior_mean[0])  # speed: the prior, whatever the plan
+    np.testing.assert_allclose(default[:2, inside, 2], 0.7)  # heading plan kept where it reaches
+    np.testing.assert_allclose(default[2], np.broadcast_to(pcfg.prior_mean, (h, 3)))  # a new episode: the prior
+    full = np.asarray(warm_start(rates, age, new_ep, pcfg, 1.0, 0.1))
+    np.testing.assert_allclose(full[:2, inside], np.broadcast_to([0.9, 0.01, 0.7], (2, int(inside.sum()), 3)))
+    half = np.asarray(warm_start(rates, age, new_ep, pcfg, 0.5, 0.1))
+    np.testing.assert_allclose(half[0, inside, 0], 0.5 * (0.9 + pcfg.prior_mean[0]), rtol=1e-6)
+    with pytest.raises(ValueError, match="warm_start_keep"):
+        LoopConfig(warm_start_keep=(0.0, 1.0, 1.5))

@@ -73,9 +73,11 @@ class LoopConfig:
     straight_speed: float | None = None  # m/s of straight-to-goal; None: the planner's top speed
     # Warm start: each replan's CEM mean starts at prior + keep x (previous plan shifted by its age - prior),
     # one keep for all rates or one per rate (dx/dt, dy/dt, dpsi/dt): 1 keeps the previous plan, 0 restarts
-    # from the action prior (the paper names only the prior). A rate the score does not select random-walks
-    # under a full warm start (see README, the oracle's speed); keep < 1 pulls it back to the prior.
-    warm_start_keep: float | tuple[float, float, float] = 1.0
+    # from the action prior (the paper names only the prior). The endpoint view selects heading, hardly
+    # speed: under a full warm start the unselected speed random-walks between its clip limits (the oracle
+    # executed ~0.39 m/s whatever the prior mean); the default restarts speed from the prior each replan and
+    # keeps the heading plan (park to goal 2: 36.9 s to the goal vs 43.8 s; README).
+    warm_start_keep: float | tuple[float, float, float] = (0.0, 1.0, 1.0)
 
     def __post_init__(self):
         keep = np.broadcast_to(np.asarray(self.warm_start_keep, np.float64), (3,))
@@ -104,6 +106,16 @@ def endpoint_views(views: ViewRenderer, encoder, poses, actions) -> plan_mod.Rol
     rgb, depth = views.render(ends.reshape(n * k, 3))
     tokens = encoder.encode(encoder.params, preprocess.rgbd(rgb, depth))
     return plan_mod.Rollout(tokens.reshape(n, k, *tokens.shape[1:]), None)
+
+
+def warm_start(plan_rates, plan_step, new_ep, pcfg: plan_mod.PlannerConfig, keep, control_dt: float):
+    """The CEM's initial mean [B, H, 3] for each world's next plan: its current plan [B, H, 3] shifted by its
+    age (``plan_step`` [B] control steps), pulled toward the action prior by ``keep`` (``LoopConfig.
+    warm_start_keep``); the prior itself for a world whose episode starts now (``new_ep`` [B])."""
+    shifted = jax.vmap(lambda r, age: plan_mod.shift_plan(r, pcfg, age * control_dt))(plan_rates, plan_step)
+    prior = jnp.broadcast_to(jnp.asarray(pcfg.prior_mean, shifted.dtype), shifted.shape)
+    keep = jnp.broadcast_to(jnp.asarray(keep, shifted.dtype), (3,))
+    return jnp.where(new_ep[:, None, None], prior, prior + keep * (shifted - prior))
 
 
 def pose3(pose6):
@@ -241,11 +253,8 @@ class ClosedLoop:
     def _replan(self, params, ls: LoopState, key, new_ep):
         """Fresh plans [B, H, 3] for every planned world. Warm start: each world's current plan shifted by its
         age; a world whose episode starts now starts from the action prior (its old plan is another episode's)."""
-        dt = self.env.cfg.control_dt
-        shifted = jax.vmap(lambda r, age: plan_mod.shift_plan(r, self.pcfg, age * dt))(ls.plan_rates, ls.plan_step)
-        prior = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, shifted.dtype), shifted.shape)
-        keep = jnp.broadcast_to(jnp.asarray(self.cfg.warm_start_keep, shifted.dtype), (3,))
-        warm = jnp.where(new_ep[:, None, None], prior, prior + keep * (shifted - prior))
+        warm = warm_start(ls.plan_rates, ls.plan_step, new_ep, self.pcfg, self.cfg.warm_start_keep,
+                          self.env.cfg.control_dt)
         rates = ls.plan_rates
         keys = jax.random.split(key, len(self.methods))
         for i, m in enumerate(self.methods):
