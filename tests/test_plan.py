@@ -217,9 +217,12 @@ def test_nan_candidates_rank_last():
 # ---- the real world model ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("variant,residual", [("visual", True), ("noprop", True), ("full", True), ("full", False)])
-def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, residual):
-    cfg = dataclasses.replace(tiny_cfg.model.with_variant(variant), residual_tokens=residual)
+@pytest.mark.parametrize("variant,residual,action_input", [
+    ("visual", True, "increments"), ("noprop", True, "increments"), ("full", True, "increments"),
+    ("full", False, "increments"), ("full", True, "rates")])
+def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, residual, action_input):
+    cfg = dataclasses.replace(tiny_cfg.model.with_variant(variant), residual_tokens=residual,
+                              action_input=action_input)
     params = dict(tiny_params[variant])
     params["film"] = {**params["film"], "fc2": {**params["film"]["fc2"]}}
     params["film"]["fc2"]["w"] = 0.1 * jax.random.normal(jax.random.key(9), params["film"]["fc2"]["w"].shape)

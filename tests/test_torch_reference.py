@@ -1,8 +1,11 @@
 """The PyTorch reference the planner benchmark times must compute what the JAX model computes."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import torch
 
 from feelwm_jax import model, plan
@@ -21,8 +24,9 @@ def _params(cfg):
     return params
 
 
-def test_step_and_proprio_encoder_match_jax(tiny_cfg):
-    cfg = tiny_cfg.model
+@pytest.mark.parametrize("action_input", ["increments", "rates"])
+def test_step_and_proprio_encoder_match_jax(tiny_cfg, action_input):
+    cfg = dataclasses.replace(tiny_cfg.model, action_input=action_input)
     params = _params(cfg)
     ref = TorchFeelWM(jax.device_get(params), cfg)
     t = cfg.context_frames

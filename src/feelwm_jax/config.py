@@ -15,6 +15,7 @@ from typing import Any
 # Action layout shared by the model, the sampler and the planner: body-frame pose change
 # (dx [m], dy [m], dpsi [rad]) over a duration dt [s].
 ACTION_DIM = 4
+ACTION_INPUTS = ("increments", "rates")  # ModelConfig.action_input
 
 # The three compared models of the paper as flags of one model:
 # name -> (proprio_input, physical_heads)
@@ -64,6 +65,10 @@ class ModelConfig:
     # 300 steps) the direct head predicted the first 0.1 s step 3.1x worse than copying the current frame;
     # the residual head 0.38x, and the full model's held-out visual loss fell 0.099 -> 0.065 (README).
     residual_tokens: bool = True
+    # What FiLM reads of each action (dx, dy, dpsi, dt): "increments" as they are, or "rates" (dx/dt, dy/dt,
+    # dpsi/dt, dt; the paper rescales increments "to preserve their rates"). Increments of a 0.1 s step are
+    # ~0.05 (m, rad) against an O(1) proprio embedding in the same FiLM input.
+    action_input: str = "increments"
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
 
@@ -80,6 +85,8 @@ class ModelConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.action_input not in ACTION_INPUTS:
+            raise ValueError(f"action_input must be one of {ACTION_INPUTS}, got {self.action_input!r}")
         if self.head_coupling not in ("joint", "probe"):
             raise ValueError(f"head_coupling must be 'joint' or 'probe', got {self.head_coupling!r}")
 

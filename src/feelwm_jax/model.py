@@ -166,6 +166,14 @@ def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None) -> jax.Ar
     return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps).reshape(t, s, d)
 
 
+def action_features(cfg: ModelConfig, actions: jax.Array) -> jax.Array:
+    """What FiLM reads of actions [..., 4] = (dx, dy, dpsi, dt): themselves, or (rates, dt) (``action_input``)."""
+    if cfg.action_input == "increments":
+        return actions
+    dt = actions[..., 3:]
+    return jnp.concatenate([actions[..., :3] / jnp.maximum(dt, 1e-3), dt], axis=-1)
+
+
 def embed_frames(
     params: Params, cfg: ModelConfig, tokens: jax.Array, cond: jax.Array | None, actions: jax.Array,
     positions: jax.Array,
@@ -178,7 +186,8 @@ def embed_frames(
     embedded once (see ``candidates``).
     """
     # FiLM: each frame's tokens are modulated by its step's action and its proprio state.
-    c = actions if cond is None else jnp.concatenate([actions, cond], axis=-1)
+    a = action_features(cfg, actions)
+    c = a if cond is None else jnp.concatenate([a, cond], axis=-1)
     x = nn.film(params["film"], tokens, c)  # [F, N, E]
     temporal = params["emb_temporal"][positions][:, None]  # [F, 1, D]
     x_in = nn.dense(params["in_proj"], x) + params["emb_spatial"][None] + temporal

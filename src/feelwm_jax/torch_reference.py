@@ -128,6 +128,9 @@ class TorchFeelWM(nn.Module):
     def step(self, tokens, cond, actions):
         """tokens [B, T, N, E], cond [B, T, Pe] | None, actions [B, T, 4] -> next tokens, proprio, risk."""
         b, t, n, e = tokens.shape
+        if self.cfg.action_input == "rates":
+            dt = actions[..., 3:]
+            actions = torch.cat([actions[..., :3] / dt.clamp_min(1e-3), dt], dim=-1)
         c = actions if cond is None else torch.cat([actions, cond], dim=-1)
         gamma, beta = self.film_fc2(F.gelu(self.film_fc1(c), approximate="tanh")).unsqueeze(2).chunk(2, dim=-1)
         x = self.in_proj(tokens * (1 + gamma) + beta) + self.emb_spatial + self.emb_temporal[:, None]
