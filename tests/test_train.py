@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from feelwm_jax import config, train
@@ -142,3 +143,12 @@ def test_fidelity_benchmark_tells_a_trained_model_from_an_untrained_one(syntheti
     assert untrained["copy_ratio"] > 1.0 and untrained["copy_ratio_at_1s"] > 1.0, untrained
     assert untrained["ratio"] < 1.1, untrained
     assert set(untrained["per_dt"]) == {"0.1", "0.2", "0.5", "1"}
+
+
+def test_module_clipping_keeps_a_spike_in_one_module_from_shrinking_the_others():
+    grads = {"head_risk": {"w": jnp.full((4,), 10.0)}, "blocks": {"w": jnp.full((4,), 0.1)}}
+    out, _ = train.clip_by_module_norm(1.0).update(grads, optax.EmptyState())
+    np.testing.assert_allclose(np.linalg.norm(out["head_risk"]["w"]), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(out["blocks"]["w"], 0.1)  # untouched: its own norm is 0.2
+    glob, _ = optax.clip_by_global_norm(1.0).update(grads, optax.clip_by_global_norm(1.0).init(grads))
+    assert float(glob["blocks"]["w"][0]) < 0.006  # the global norm scales it by 1/20

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 
 
-def _override(cfg, item: str):
+def _override(cfg, item: str, flag: str):
     """``cfg`` with one scalar field set from ``FIELD=VALUE`` (bool: true/false; int, float, str)."""
     name, sep, text = item.partition("=")
     fields = {f.name: f for f in dataclasses.fields(cfg)}
     current = getattr(cfg, name, None)
     if not sep or name not in fields or isinstance(current, tuple):
         scalars = sorted(n for n in fields if not isinstance(getattr(cfg, n), tuple))
-        raise SystemExit(f"error: --model {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(scalars)}")
+        raise SystemExit(f"error: {flag} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(scalars)}")
     try:
         if isinstance(current, bool):
             if text.lower() not in ("true", "false", "1", "0"):
@@ -29,7 +29,7 @@ def _override(cfg, item: str):
             value = type(current)(text)
         return dataclasses.replace(cfg, **{name: value})
     except ValueError as e:
-        raise SystemExit(f"error: --model {item!r}: {e}") from e
+        raise SystemExit(f"error: {flag} {item!r}: {e}") from e
 
 
 def _build_config(args):
@@ -43,7 +43,9 @@ def _build_config(args):
     if args.seed is not None:
         train = dataclasses.replace(train, seed=args.seed)
     for item in getattr(args, "model", None) or []:
-        model = _override(model, item)
+        model = _override(model, item, "--model")
+    for item in getattr(args, "train_config", None) or []:
+        train = _override(train, item, "--train-config")
     if getattr(args, "dataset", None):
         # The proprio window's shape is the dataset's (the robot's sensors); the token shape must match the
         # encoder it was built with, which the dataset source checks.
@@ -234,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override ModelConfig fields of the preset, e.g. residual_tokens=false head_coupling=joint")
+    t.add_argument("--train-config", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="override TrainConfig fields of the preset, e.g. grad_clip_scope=module learning_rate=1e-3")
     t.set_defaults(func=cmd_train)
 
     c = sub.add_parser("config", help="print a preset's config and parameter count")

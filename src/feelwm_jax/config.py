@@ -140,6 +140,10 @@ class TrainConfig:
     adam_b1: float = 0.9  # optax / torch default (ours)
     adam_b2: float = 0.999
     grad_clip_norm: float = 1.0  # global-norm clipping (ours; the paper does not say)
+    # What one norm is taken over: "global" (all parameters) or "module" (each top-level parameter group:
+    # film, blocks, head_risk, ...; so a spike of the rare-event risk loss does not shrink the visual
+    # pathway's step).
+    grad_clip_scope: str = "global"
     lambda_prop: float = 0.5  # lambda_p (paper)
     lambda_fail: float = 1.0  # lambda_c (paper)
     cosine_weight: float = 0.1  # cosine-distance weight in the visual loss (paper)
@@ -162,6 +166,8 @@ class TrainConfig:
             raise ValueError("need 0 <= tf_hold_frac <= tf_decay_end_frac <= 1")
         if any(dt <= 0 for dt in self.step_durations_s):
             raise ValueError(f"step durations must be positive, got {self.step_durations_s}")
+        if self.grad_clip_scope not in ("global", "module"):
+            raise ValueError(f"grad_clip_scope must be 'global' or 'module', got {self.grad_clip_scope!r}")
 
 
 @dataclass(frozen=True)

@@ -71,9 +71,22 @@ def decay_mask(params) -> Any:
     return jax.tree_util.tree_map_with_path(is_kernel, params)
 
 
+def clip_by_module_norm(max_norm: float) -> optax.GradientTransformation:
+    """Global-norm clipping applied to each top-level entry of the gradient dict on its own."""
+    clip = optax.clip_by_global_norm(max_norm)
+
+    def update(updates, state, params=None):
+        del params
+        return {k: clip.update(v, clip.init(v))[0] for k, v in updates.items()}, state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def make_optimizer(cfg: TrainConfig, total_steps: int) -> optax.GradientTransformation:
+    clip = (optax.clip_by_global_norm(cfg.grad_clip_norm) if cfg.grad_clip_scope == "global"
+            else clip_by_module_norm(cfg.grad_clip_norm))
     return optax.chain(
-        optax.clip_by_global_norm(cfg.grad_clip_norm),
+        clip,
         optax.adamw(
             learning_rate_schedule(cfg, total_steps),
             b1=cfg.adam_b1,
