@@ -251,8 +251,8 @@ class ClosedLoop:
         return result.rates
 
     def _replan(self, params, ls: LoopState, key, new_ep):
-        """Fresh plans [B, H, 3] for every planned world. Warm start: each world's current plan shifted by its
-        age; a world whose episode starts now starts from the action prior (its old plan is another episode's)."""
+        """Fresh plans [B, H, 3] for every planned world, warm started by ``warm_start`` (a world whose episode
+        starts now starts from the action prior: its old plan is another episode's)."""
         warm = warm_start(ls.plan_rates, ls.plan_step, new_ep, self.pcfg, self.cfg.warm_start_keep,
                           self.env.cfg.control_dt)
         rates = ls.plan_rates
