@@ -23,13 +23,19 @@ def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def visual_loss(pred: jax.Array, target: jax.Array, mask: jax.Array, cosine_weight: float) -> jax.Array:
-    """Per patch: mean squared error over E + cosine_weight * (1 - cos). pred/target [B, H, N, E]."""
+def visual_terms(pred: jax.Array, target: jax.Array, cosine_weight: float) -> tuple[jax.Array, jax.Array]:
+    """Per patch [..., N]: the visual loss, mean squared error over E + cosine_weight * (1 - cos), and the
+    cosine itself. pred/target [..., N, E]."""
     se = jnp.mean(jnp.square(pred - target), axis=-1)
     dot = jnp.sum(pred * target, axis=-1)
     norms = jnp.linalg.norm(pred, axis=-1) * jnp.linalg.norm(target, axis=-1)
     cos = dot / jnp.maximum(norms, _EPS)
-    per_patch = se + cosine_weight * (1.0 - cos)  # [B, H, N]
+    return se + cosine_weight * (1.0 - cos), cos
+
+
+def visual_loss(pred: jax.Array, target: jax.Array, mask: jax.Array, cosine_weight: float) -> jax.Array:
+    """``visual_terms``' loss, averaged over patches and the masked steps. pred/target [B, H, N, E]."""
+    per_patch, _ = visual_terms(pred, target, cosine_weight)  # [B, H, N]
     return masked_mean(jnp.mean(per_patch, axis=-1), mask)
 
 

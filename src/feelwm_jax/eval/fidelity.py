@@ -26,20 +26,16 @@ import numpy as np
 
 from feelwm_jax import config, train
 from feelwm_jax.batch import Batch
-from feelwm_jax.losses import pos_weight_from_frequency
+from feelwm_jax.losses import pos_weight_from_frequency, visual_terms
 from feelwm_jax.metrics import roc_auc
 from feelwm_jax.synthetic import SyntheticSource
-
-_EPS = 1e-8
 
 
 @jax.jit
 def _per_step(pred, target, cosine_weight):
-    """Per sample and step [B, H]: the visual loss (as ``losses.visual_loss``) and the mean per-patch cosine."""
-    se = jnp.mean(jnp.square(pred - target), axis=-1)
-    cos = jnp.sum(pred * target, -1) / jnp.maximum(jnp.linalg.norm(pred, axis=-1) * jnp.linalg.norm(target, axis=-1),
-                                                   _EPS)
-    return jnp.mean(se + cosine_weight * (1.0 - cos), -1), jnp.mean(cos, -1)
+    """Per sample and step [B, H]: the training's visual loss and the mean per-patch cosine."""
+    loss, cos = visual_terms(pred, target, cosine_weight)
+    return jnp.mean(loss, -1), jnp.mean(cos, -1)
 
 
 class _Sums:
