@@ -81,6 +81,10 @@ def test_dropout_identity_in_eval_and_scaled_in_training():
     y = np.asarray(nn.dropout(jax.random.key(0), x, 0.5))
     assert set(np.unique(y)) <= {0.0, 2.0}
     assert 0.4 < (y == 0).mean() < 0.6
+    # At the paper's rate the byte mask drops ~10 % and keeps the mean (rate quantised to 26/256).
+    z = np.asarray(nn.dropout(jax.random.key(1), jnp.ones((200_000,)), 0.1))
+    assert abs((z == 0).mean() - 26 / 256) < 0.003
+    assert abs(z.mean() - 1.0) < 0.005
 
 
 def test_materialize_draws_independent_leaves_with_their_std():
