@@ -138,6 +138,20 @@ def test_film_is_identity_at_init(tiny_cfg, tiny_params):
     np.testing.assert_array_equal(a.tokens, b.tokens)
 
 
+def test_action_blocks_start_as_identity_then_read_the_current_action():
+    cfg = dataclasses.replace(config.tiny().model, action_blocks=True)
+    params = model.init_params(jax.random.key(0), cfg)
+    tokens, proprio, actions = _inputs(cfg)
+    t = cfg.context_frames
+    cond = model.encode_proprio(params, cfg, proprio[:t])
+    other = actions[:t].at[-1].set(jnp.array([0.8, 0.0, -0.5, 1.0]))
+    step = lambda p, a: model.step(p, cfg, tokens[:t], cond, a).tokens
+    np.testing.assert_array_equal(step(params, actions[:t]), step(params, other))  # zero-initialised
+    ada = params["blocks"]["ada"]
+    params["blocks"] = {**params["blocks"], "ada": {**ada, "w": 0.1 * jnp.ones_like(ada["w"])}}
+    assert float(jnp.abs(step(params, actions[:t]) - step(params, other)).max()) > 1e-4
+
+
 def test_teacher_forced_step_one_equals_rollout_step_one(tiny_cfg, tiny_params):
     cfg = tiny_cfg.model
     t = cfg.context_frames

@@ -238,6 +238,25 @@ def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, res
         np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-5)
 
 
+def test_fast_candidate_rollout_with_action_blocks_equals_plain():
+    cfg = dataclasses.replace(config.tiny().model, action_blocks=True)
+    params = model.init_params(jax.random.key(3), cfg)
+    ada = params["blocks"]["ada"]
+    ada_w = 0.3 * jax.random.normal(jax.random.key(4), ada["w"].shape)
+    params["blocks"] = {**params["blocks"], "ada": {**ada, "w": ada_w}}
+    t, h = cfg.context_frames, cfg.horizon
+    k = jax.random.split(jax.random.key(1), 4)
+    ctx = model.encode_context(params, cfg, jax.random.normal(k[0], (t, cfg.num_tokens, cfg.token_dim)),
+                               jax.random.normal(k[1], (t, cfg.proprio_window, cfg.proprio_channels)))
+    past, acts = jax.random.uniform(k[2], (t - 1, 4)), jax.random.uniform(k[3], (16, h, 4))
+    both = jax.jit(lambda a: (candidates.rollout_candidates_plain(params, cfg, ctx, past, a),
+                              candidates.rollout_candidates(params, cfg, ctx, past, a)))
+    plain, fast = both(acts)
+    assert float(jnp.std(plain.tokens[:, 0], axis=0).mean()) > 1e-3  # the candidates' actions matter
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fast), strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-5)
+
+
 def test_fast_rollout_with_resampler_equals_plain():
     cfg = dataclasses.replace(config.tiny().model, num_tokens=8, resampler_latents=2)
     params = jax.jit(model.init_params, static_argnums=1)(jax.random.key(0), cfg)

@@ -22,7 +22,18 @@ import jax.numpy as jnp
 
 from feelwm_jax import nn
 from feelwm_jax.config import ACTION_DIM, ModelConfig
-from feelwm_jax.model import Context, Params, StepOutput, embed_frames, feedback, readout, unroll
+from feelwm_jax.model import (
+    Context,
+    Params,
+    StepOutput,
+    action_embedding,
+    block_modulation,
+    embed_frames,
+    feedback,
+    norm_modulated,
+    readout,
+    unroll,
+)
 
 
 def _check(cfg: ModelConfig, context: Context, past_actions: jax.Array, actions: jax.Array) -> None:
@@ -52,19 +63,21 @@ def _kv(p: Params, h: jax.Array, cfg: ModelConfig):
     return nn.key_value_heads(p["attn"]["k"], h, cfg.num_heads), nn.key_value_heads(p["attn"]["v"], h, cfg.num_heads)
 
 
-def _finish(p: Params, x: jax.Array, o: jax.Array, cfg: ModelConfig) -> jax.Array:
+def _finish(p: Params, x: jax.Array, o: jax.Array, cfg: ModelConfig, mod=None) -> jax.Array:
     """Residual attention output, then the residual MLP (as model._block without dropout)."""
     x = x + nn.merge_heads(p["attn"]["o"], o)
-    return x + nn.mlp(p["mlp"], _ln(p["norm2"], x, cfg))
+    return x + nn.mlp(p["mlp"], norm_modulated(p, x, mod, 1, cfg.layer_norm_eps))
 
 
 def dynamics_shared_prefix(
-    params: Params, cfg: ModelConfig, x_prefix: jax.Array | None, x_suffix: jax.Array
+    params: Params, cfg: ModelConfig, x_prefix: jax.Array | None, x_suffix: jax.Array,
+    emb_prefix: jax.Array | None = None, emb_suffix: jax.Array | None = None,
 ) -> jax.Array:
     """Current-frame output of the transformer over [prefix frames, suffix frames] per candidate.
 
     x_prefix [P, S, D] frames shared by all candidates (or None), x_suffix [K, Q, S, D] ->
     final-normed [K, S, D], equal to ``model.dynamics(concat(prefix, suffix_k))[-1]``.
+    emb_prefix [P, D], emb_suffix [K, Q, D]: the frames' action embeddings (``action_blocks``) or None.
     """
     k_cand, q_frames, s, d = x_suffix.shape
     p_frames = 0 if x_prefix is None else x_prefix.shape[0]
@@ -75,26 +88,34 @@ def dynamics_shared_prefix(
     mask_suffix = frame_k[None, :] <= frame_q[:, None]  # [Q*S, (P+Q)*S]
     mask_prefix = frame_k[None, : p_frames * s] <= frame_k[: p_frames * s, None] if p_frames else None
 
-    def keys_values(p, xp, xs):
-        hs = jax.vmap(lambda x: _ln(p["norm1"], x, cfg))(xs)
+    eps = cfg.layer_norm_eps
+
+    def mods(p):
+        mp = None if emb_prefix is None else block_modulation(p, emb_prefix, s)
+        ms = None if emb_suffix is None else jax.vmap(lambda e: block_modulation(p, e, s))(emb_suffix)
+        return mp, ms
+
+    def keys_values(p, xp, xs, mp, ms):
+        hs = jax.vmap(lambda x, m: norm_modulated(p, x, m, 0, eps))(xs, ms)
         ks, vs = jax.vmap(lambda h: _kv(p, h, cfg))(hs)  # [K, Q*S, h, e]
         if xp is None:
             return hs, None, ks, vs
-        hp = _ln(p["norm1"], xp, cfg)
+        hp = norm_modulated(p, xp, mp, 0, eps)
         kp, vp = _kv(p, hp, cfg)  # [P*S, h, e], computed once
         bcast = lambda a: jnp.broadcast_to(a, (k_cand,) + a.shape)
         return hs, hp, jnp.concatenate([bcast(kp), ks], axis=1), jnp.concatenate([bcast(vp), vs], axis=1)
 
     def layer(carry, p):
         xp, xs = carry
-        hs, hp, k_all, v_all = keys_values(p, xp, xs)
+        mp, ms = mods(p)
+        hs, hp, k_all, v_all = keys_values(p, xp, xs, mp, ms)
         qs = jax.vmap(lambda h: nn.split_heads(p["attn"]["q"], h, cfg.num_heads))(hs)
         o = jax.vmap(lambda q, k, v: nn.attend(q, k, v, mask_suffix))(qs, k_all, v_all)
-        xs = jax.vmap(lambda x, o: _finish(p, x, o, cfg))(xs, o)
+        xs = jax.vmap(lambda x, o, m: _finish(p, x, o, cfg, m))(xs, o, ms)
         if xp is not None:
             qp = nn.split_heads(p["attn"]["q"], hp, cfg.num_heads)
             kp, vp = k_all[0, : p_frames * s], v_all[0, : p_frames * s]
-            xp = _finish(p, xp, nn.attend(qp, kp, vp, mask_prefix), cfg)
+            xp = _finish(p, xp, nn.attend(qp, kp, vp, mask_prefix), cfg, mp)
         return (xp, xs), None
 
     blocks = params["blocks"]
@@ -102,11 +123,13 @@ def dynamics_shared_prefix(
     last = jax.tree_util.tree_map(lambda a: a[-1], blocks)
     (xp, xs), _ = jax.lax.scan(layer, (xp, xs), first)
     # Last layer: keys/values of every frame, queries and MLP for the current frame only.
-    hs, _, k_all, v_all = keys_values(last, xp, xs)
+    mp, ms = mods(last)
+    hs, _, k_all, v_all = keys_values(last, xp, xs, mp, ms)
     x_cur, h_cur = xs[:, -s:], hs[:, -s:]
+    m_cur = None if ms is None else ms[:, -s:]
     q_cur = jax.vmap(lambda h: nn.split_heads(last["attn"]["q"], h, cfg.num_heads))(h_cur)
     o = jax.vmap(lambda q, k, v: nn.attend(q, k, v, None))(q_cur, k_all, v_all)
-    x_cur = jax.vmap(lambda x, o: _finish(last, x, o, cfg))(x_cur, o)
+    x_cur = jax.vmap(lambda x, o, m: _finish(last, x, o, cfg, m))(x_cur, o, m_cur)
     return _ln(params["final_norm"], x_cur, cfg)
 
 
@@ -145,7 +168,9 @@ def rollout_candidates(
         x_in_s, x_s = jax.vmap(lambda tok, c, a, pos=suffix_pos: embed(tok, c, a, pos))(
             cand_tokens, cand_cond, actions[:, :q]
         )
-        hidden = dynamics_shared_prefix(params, cfg, x_p, x_s)
+        emb_p = action_embedding(params, cfg, past_actions[j:])
+        emb_s = None if emb_p is None else jax.vmap(lambda a: action_embedding(params, cfg, a))(actions[:, :q])
+        hidden = dynamics_shared_prefix(params, cfg, x_p, x_s, emb_p, emb_s)
         last_cond = None if cand_cond is None else cand_cond[:, -1]
         out = jax.vmap(lambda hh, xi, c, tk: readout(params, cfg, hh, xi, c, tk))(hidden, x_in_s[:, -1], last_cond,
                                                                                    cand_tokens[:, -1])
@@ -158,7 +183,8 @@ def rollout_candidates(
             tok, cond = window
             act = jax.lax.dynamic_slice_in_dim(actions, j - t + 1, t, axis=1)  # [K, T, 4]
             x_in, x = jax.vmap(lambda a, b, c: embed(a, b, c, jnp.arange(t)))(tok, cond, act)
-            hidden = dynamics_shared_prefix(params, cfg, None, x)
+            emb = None if not cfg.action_blocks else jax.vmap(lambda a: action_embedding(params, cfg, a))(act)
+            hidden = dynamics_shared_prefix(params, cfg, None, x, None, emb)
             last_cond = None if cond is None else cond[:, -1]
             out = jax.vmap(lambda hh, xi, c, tk: readout(params, cfg, hh, xi, c, tk))(hidden, x_in[:, -1], last_cond,
                                                                                        tok[:, -1])

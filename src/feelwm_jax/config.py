@@ -69,6 +69,10 @@ class ModelConfig:
     # dpsi/dt, dt; the paper rescales increments "to preserve their rates"). Increments of a 0.1 s step are
     # ~0.05 (m, rad) against an O(1) proprio embedding in the same FiLM input.
     action_input: str = "increments"
+    # Also condition every transformer block on each frame's action (ours, off = the paper): an action
+    # embedding shifts and scales both layer norms of each block for that frame's tokens (adaLN,
+    # zero-initialised, so the model starts as without it), as NWM conditions every block.
+    action_blocks: bool = False
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
 

@@ -64,6 +64,12 @@ def param_spec(cfg: ModelConfig) -> Params:
     if cfg.physical_heads:
         for name, out in (("head_proprio", cfg.num_targets), ("head_risk", 1)):
             spec[name] = {"norm": nn.init_layernorm(d), "mlp": nn.init_mlp(cfg.head_input_dim, cfg.head_hidden, out)}
+    if cfg.action_blocks:
+        # Rates and increments are both O(1) inputs; fan-in init keeps the embedding O(1) too.
+        spec["action_embed"] = {
+            "fc1": nn.init_dense(_BLOCK_ACTION_FEATURES, d, std=1.0 / _BLOCK_ACTION_FEATURES**0.5),
+            "fc2": nn.init_dense(d, d),
+        }
     if cfg.resampler_latents:
         spec["resampler"] = {
             "emb_latents": nn.normal((cfg.resampler_latents, d)),
@@ -74,12 +80,18 @@ def param_spec(cfg: ModelConfig) -> Params:
 
 
 def _block_spec(cfg: ModelConfig) -> Params:
-    return {
+    spec = {
         "norm1": nn.init_layernorm(cfg.width),
         "attn": nn.init_attention(cfg.width),
         "norm2": nn.init_layernorm(cfg.width),
         "mlp": nn.init_mlp(cfg.width, cfg.mlp_hidden),
     }
+    if cfg.action_blocks:  # (shift, scale) of norm1 and of norm2 from the frame's action embedding
+        spec["ada"] = nn.init_dense(cfg.width, 4 * cfg.width, zero=True)
+    return spec
+
+
+_BLOCK_ACTION_FEATURES = 7  # (dx, dy, dpsi) / dt, dt, (dx, dy, dpsi)
 
 
 def _cross_block_spec(cfg: ModelConfig) -> Params:
@@ -130,13 +142,38 @@ def frame_causal_mask(num_frames: int, tokens_per_frame: int) -> jax.Array:
     return frame[None, :] <= frame[:, None]
 
 
-def _block(p: Params, x: jax.Array, mask: jax.Array, cfg: ModelConfig, key) -> jax.Array:
-    """Pre-norm transformer block. x [L, D]."""
+def action_embedding(params: Params, cfg: ModelConfig, actions: jax.Array) -> jax.Array | None:
+    """What every block reads of each frame's action (``action_blocks``): [F, 4] -> [F, D], else None."""
+    if not cfg.action_blocks:
+        return None
+    dt = actions[..., 3:]
+    x = jnp.concatenate([actions[..., :3] / jnp.maximum(dt, 1e-3), dt, actions[..., :3]], axis=-1)
+    return nn.mlp(params["action_embed"], x)
+
+
+def block_modulation(p: Params, emb: jax.Array | None, tokens_per_frame: int) -> jax.Array | None:
+    """One block's per-token adaLN parameters from frame action embeddings [F, D] -> [F*S, 4D] (or None)."""
+    if emb is None:
+        return None
+    return jnp.repeat(nn.dense(p["ada"], emb), tokens_per_frame, axis=0)
+
+
+def norm_modulated(p: Params, x: jax.Array, mod: jax.Array | None, which: int, eps: float) -> jax.Array:
+    """Layer norm ``norm1``/``norm2`` (which = 0/1) of a block, shifted and scaled by ``mod`` when given."""
+    h = nn.layernorm(p[f"norm{which + 1}"], x, eps)
+    if mod is None:
+        return h
+    shift, scale = jnp.split(mod[..., 2 * which * x.shape[-1] : 2 * (which + 1) * x.shape[-1]], 2, axis=-1)
+    return h * (1.0 + scale) + shift
+
+
+def _block(p: Params, x: jax.Array, mask: jax.Array, cfg: ModelConfig, key, mod=None) -> jax.Array:
+    """Pre-norm transformer block. x [L, D], mod [L, 4D] | None (``block_modulation``)."""
     k_attn, k_res1, k_mlp, k_res2 = jax.random.split(key, 4) if key is not None else (None,) * 4
-    h = nn.layernorm(p["norm1"], x, cfg.layer_norm_eps)
+    h = norm_modulated(p, x, mod, 0, cfg.layer_norm_eps)
     h = nn.attention(p["attn"], h, h, mask, cfg.num_heads, key=k_attn, rate=cfg.dropout)
     x = x + nn.dropout(k_res1, h, cfg.dropout)
-    h = nn.mlp(p["mlp"], nn.layernorm(p["norm2"], x, cfg.layer_norm_eps), key=k_mlp, rate=cfg.dropout)
+    h = nn.mlp(p["mlp"], norm_modulated(p, x, mod, 1, cfg.layer_norm_eps), key=k_mlp, rate=cfg.dropout)
     return x + nn.dropout(k_res2, h, cfg.dropout)
 
 
@@ -151,15 +188,15 @@ def _cross_block(p: Params, q: jax.Array, kv: jax.Array, cfg: ModelConfig) -> ja
     return q + nn.mlp(p["mlp"], nn.layernorm(p["norm_mlp"], q, eps))
 
 
-def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None) -> jax.Array:
-    """Frame-block-causal transformer. x [T, S, D] -> final-normed [T, S, D]."""
+def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None, act_emb: jax.Array | None = None) -> jax.Array:
+    """Frame-block-causal transformer. x [T, S, D], act_emb [T, D] | None -> final-normed [T, S, D]."""
     t, s, d = x.shape
     mask = frame_causal_mask(t, s)
     keys = jax.random.split(key, cfg.depth) if key is not None else None
 
     def layer(h, xs):
         p, k = xs
-        return _block(p, h, mask, cfg, k), None
+        return _block(p, h, mask, cfg, k, block_modulation(p, act_emb, s)), None
 
     # Layers are stacked on a leading axis and scanned: one compiled block, whatever the depth.
     h, _ = jax.lax.scan(layer, x.reshape(t * s, d), (params["blocks"], keys))
@@ -246,7 +283,7 @@ def step(
     ``key`` enables dropout (training); None is evaluation.
     """
     x_in, x = embed_frames(params, cfg, tokens, cond, actions, jnp.arange(tokens.shape[0]))
-    h = dynamics(params, cfg, x, key)[-1]  # [S, D], the current frame's representation
+    h = dynamics(params, cfg, x, key, action_embedding(params, cfg, actions))[-1]  # [S, D], the current frame
     return readout(params, cfg, h, x_in[-1], None if cond is None else cond[-1], tokens[-1])
 
 

@@ -100,6 +100,8 @@ class TorchFeelWM(nn.Module):
         super().__init__()
         if cfg.resampler_latents:
             raise NotImplementedError("the PyTorch reference does not mirror the perceiver resampler")
+        if cfg.action_blocks:
+            raise NotImplementedError("the PyTorch reference does not mirror the per-block action conditioning")
         self.cfg = cfg
         eps = cfg.layer_norm_eps
         self.film_fc1, self.film_fc2 = _linear(params["film"]["fc1"]), _linear(params["film"]["fc2"])
