@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
+from feelwm_jax import config
 from feelwm_jax.cli import main
 
 
@@ -103,13 +104,17 @@ def test_train_model_overrides_reach_the_config():
 
     ns = argparse.Namespace(preset="tiny", variant="full", batch_size=None, seed=None,
                             model=["residual_tokens=false", "head_coupling=joint", "depth=3"],
-                            train_config=["grad_clip_scope=module", "learning_rate=1e-3"])
+                            train_config=["grad_clip_scope=module", "learning_rate=1e-3",
+                                          "step_schedules_s=[[0.1, 0.1, 0.1, 0.1, 0.5, 0.5, 1.0, 1.0]]"])
     cfg = _build_config(ns)
     m = cfg.model
     assert (m.residual_tokens, m.head_coupling, m.depth) == (False, "joint", 3)
     assert (cfg.train.grad_clip_scope, cfg.train.learning_rate) == ("module", 1e-3)
+    assert cfg.train.step_schedules_s == (config.PLANNER_STEP_DURATIONS_S,)
     for bad in (["residual_tokens=maybe"], ["nope=1"], ["depth"], ["proprio_conv=1"], ["head_coupling=mixed"]):
         with pytest.raises(SystemExit, match="error: --model"):
             _build_config(argparse.Namespace(**{**vars(ns), "model": bad}))
     with pytest.raises(SystemExit, match="error: --train-config"):
         _build_config(argparse.Namespace(**{**vars(ns), "train_config": ["grad_clip_scope=sometimes"]}))
+    with pytest.raises(SystemExit, match="JSON list"):
+        _build_config(argparse.Namespace(**{**vars(ns), "train_config": ["step_schedules_s=0.1,0.5"]}))

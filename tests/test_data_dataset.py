@@ -132,8 +132,9 @@ def test_actions_integrate_back_to_the_recorded_poses(source):
     times = np.asarray(source.arrays["frame_times"])
     t = TINY.context_frames
     for i in range(8):
-        stride = source.strides[k[i]]
-        idx = present[i] + (np.arange(t + TINY.horizon) - (t - 1)) * stride
+        stride = source.strides[k[i], 0]
+        idx = present[i] + source.offsets[k[i]]
+        np.testing.assert_array_equal(idx, present[i] + (np.arange(t + TINY.horizon) - (t - 1)) * stride)
         n = int(np.sum(idx < end[i]))
         truth = true_pose(times[idx[:n]])
         poses = integrate_pose_changes(truth[0], b.actions[i, : n - 1].astype(np.float64))
@@ -145,14 +146,37 @@ def test_actions_integrate_back_to_the_recorded_poses(source):
         assert chord == pytest.approx(0.6 * stride * 0.1, rel=0.01)
 
 
+PLANNER_SCHEDULE = (0.1, 0.1, 0.1, 0.1, 0.5, 0.5, 1.0, 1.0)
+
+
+def test_a_step_schedule_is_drawn_like_a_dt_with_its_own_durations(dataset):
+    src = DatasetSource(dataset[0], TINY, batch_size=64, seed=4, dts=(0.2,), schedules=(PLANNER_SCHEDULE,))
+    t = TINY.context_frames
+    sched = (0.1,) * (t - 1) + PLANNER_SCHEDULE
+    b = src.batch(0)
+    k, present, end = src.sample_indices(np.random.default_rng([src.seed, 0, 0]))
+    assert set(k) == {0, 1}
+    times = np.asarray(src.arrays["frame_times"])
+    for i in np.flatnonzero(k == 1)[:6]:
+        np.testing.assert_allclose(b.actions[i, :, 3], sched, atol=1e-6)
+        idx = present[i] + np.concatenate([[0], np.cumsum(np.round(np.asarray(sched) * 10).astype(int))]) - (t - 1)
+        n = int(np.sum(idx < end[i]))
+        assert n > t
+        truth = true_pose(times[idx[:n]])
+        poses = integrate_pose_changes(truth[0], b.actions[i, : n - 1].astype(np.float64))
+        np.testing.assert_allclose(poses[:, :2], truth[:, :2], atol=1e-4)
+    with pytest.raises(ValueError, match="H = 8"):
+        DatasetSource(dataset[0], TINY, batch_size=4, schedules=((0.1, 0.5),))
+
+
 def test_steps_past_the_episode_end_are_masked_not_padded(source):
-    t, h = TINY.context_frames, TINY.horizon
+    t = TINY.context_frames
     masked = 0
     for step in range(10):
         b = source.batch(step)
         k, present, end = source.sample_indices(np.random.default_rng([source.seed, 0, step]))
         for i in range(b.valid.shape[0]):
-            idx = present[i] + (np.arange(t + h) - (t - 1)) * source.strides[k[i]]
+            idx = present[i] + source.offsets[k[i]]
             exists = idx < end[i]
             gone = ~exists[t:]
             assert np.all(b.valid[i][gone] == 0) and np.all(b.labels[i][gone] == 0)

@@ -11,17 +11,25 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.config import tupleize
+
 
 def _override(cfg, item: str, flag: str):
-    """``cfg`` with one scalar field set from ``FIELD=VALUE`` (bool: true/false; int, float, str)."""
+    """``cfg`` with one field set from ``FIELD=VALUE`` (bool: true/false; int, float, str; tuples: a JSON list)."""
     name, sep, text = item.partition("=")
     fields = {f.name: f for f in dataclasses.fields(cfg)}
     current = getattr(cfg, name, None)
-    if not sep or name not in fields or isinstance(current, tuple):
-        scalars = sorted(n for n in fields if not isinstance(getattr(cfg, n), tuple))
-        raise SystemExit(f"error: {flag} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(scalars)}")
+    if not sep or name not in fields:
+        raise SystemExit(f"error: {flag} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
     try:
-        if isinstance(current, bool):
+        if isinstance(current, tuple):
+            try:
+                value = tupleize(json.loads(text))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{name} is a tuple: give a JSON list, e.g. {list(current) or [[0.1, 0.5]]}") from e
+            if not isinstance(value, tuple):
+                raise ValueError(f"{name} is a tuple: give a JSON list, got {text!r}")
+        elif isinstance(current, bool):
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(f"{text!r} is not true or false")
             value = text.lower() in ("true", "1")
@@ -73,7 +81,8 @@ def _make_source(args, cfg):
         from feelwm_jax.data.sampler import DatasetSource
 
         try:
-            src = DatasetSource(args.dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed)
+            src = DatasetSource(args.dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
+                                dts=cfg.train.step_durations_s, schedules=cfg.train.step_schedules_s)
         except DatasetError as e:
             raise SystemExit(f"error: {e}") from e
         return src, src.describe()

@@ -17,6 +17,10 @@ from typing import Any
 ACTION_DIM = 4
 ACTION_INPUTS = ("increments", "rates")  # ModelConfig.action_input
 
+# Step durations of the planner's H-step rollout: 8 steps spanning 3.4 s (paper). The planner's default
+# (plan.PlannerConfig) and the training schedule that mirrors it (TrainConfig.step_schedules_s).
+PLANNER_STEP_DURATIONS_S = (0.1, 0.1, 0.1, 0.1, 0.5, 0.5, 1.0, 1.0)
+
 # The three compared models of the paper as flags of one model:
 # name -> (proprio_input, physical_heads)
 VARIANTS: dict[str, tuple[bool, bool]] = {
@@ -155,6 +159,9 @@ class TrainConfig:
     prop_channel_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     physical_horizon_s: float = 1.0  # H_p: physical losses only on steps within 1 s (paper)
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
+    # H-step duration schedules drawn like one more dt each (ours; the paper draws one dt per sample):
+    # e.g. (PLANNER_STEP_DURATIONS_S,), so the model also trains on the mixed windows the planner rolls out.
+    step_schedules_s: tuple[tuple[float, ...], ...] = ()
     # Teacher forcing probability: tf_start until tf_hold_frac of training, then linear to
     # tf_end at tf_decay_end_frac, then tf_end (paper: 1.0, first quarter, next half, 0.5).
     tf_start: float = 1.0
@@ -168,8 +175,8 @@ class TrainConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0.0 <= self.tf_hold_frac <= self.tf_decay_end_frac <= 1.0:
             raise ValueError("need 0 <= tf_hold_frac <= tf_decay_end_frac <= 1")
-        if any(dt <= 0 for dt in self.step_durations_s):
-            raise ValueError(f"step durations must be positive, got {self.step_durations_s}")
+        if any(dt <= 0 for dt in self.step_durations_s + sum(self.step_schedules_s, ())):
+            raise ValueError(f"step durations must be positive, got {self.step_durations_s} {self.step_schedules_s}")
         if self.grad_clip_scope not in ("global", "module"):
             raise ValueError(f"grad_clip_scope must be 'global' or 'module', got {self.grad_clip_scope!r}")
 
@@ -196,10 +203,10 @@ class Config:
         )
 
 
-def _tupleize(value: Any) -> Any:
+def tupleize(value: Any) -> Any:
     """JSON turns tuples into lists; frozen configs need hashable tuples back."""
     if isinstance(value, list):
-        return tuple(_tupleize(v) for v in value)
+        return tuple(tupleize(v) for v in value)
     return value
 
 
@@ -208,7 +215,7 @@ def _dataclass_from_dict(cls, d: dict[str, Any]):
     unknown = sorted(set(d) - known)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields: {unknown}")
-    return cls(**{k: _tupleize(v) for k, v in d.items()})
+    return cls(**{k: tupleize(v) for k, v in d.items()})
 
 
 def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -217,7 +224,7 @@ def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     db = b if isinstance(b, dict) else dataclasses.asdict(b)
     lines = []
     for key in sorted(set(da) | set(db)):
-        va, vb = _tupleize(da.get(key, "<missing>")), _tupleize(db.get(key, "<missing>"))
+        va, vb = tupleize(da.get(key, "<missing>")), tupleize(db.get(key, "<missing>"))
         if isinstance(va, dict) and isinstance(vb, dict):
             lines += config_diff(va, vb, f"{prefix}{key}.")
         elif va != vb:

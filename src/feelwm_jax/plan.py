@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import candidates as cand
-from feelwm_jax.config import ModelConfig
+from feelwm_jax.config import PLANNER_STEP_DURATIONS_S, ModelConfig
 from feelwm_jax.model import Context, encode_context
 
 _EPS = 1e-8
@@ -36,8 +36,7 @@ class PlannerConfig:
     num_candidates: int = 64  # K per iteration (paper, simulation)
     iterations: int = 2  # I (paper)
     elite_fraction: float = 0.1  # top 10 % (paper)
-    # Step durations of the H-step rollout: 8 steps spanning 3.4 s (paper).
-    step_durations_s: tuple[float, ...] = (0.1, 0.1, 0.1, 0.1, 0.5, 0.5, 1.0, 1.0)
+    step_durations_s: tuple[float, ...] = PLANNER_STEP_DURATIONS_S  # 8 steps spanning 3.4 s (paper)
     # Rate limits (dx/dt [m/s], dy/dt [m/s], dpsi/dt [rad/s]): a Husky-class skid steer.
     rate_low: tuple[float, float, float] = (-0.2, -0.05, -1.0)
     rate_high: tuple[float, float, float] = (1.0, 0.05, 1.0)

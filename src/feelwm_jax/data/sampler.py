@@ -3,7 +3,9 @@
 Each sample draws one dt from {0.1, 0.2, 0.5, 1.0} s (paper), an episode of its split (weighted by its
 frame count) and a present frame with a full context of T frames spaced by dt behind it. The H future frames
 follow at the same spacing; steps past the episode's end are masked (valid = 0, arrays zero), never
-padded with copies. Actions are the body-frame pose changes between consecutive chosen frames, computed
+padded with copies. Optional ``schedules`` (ours) are drawn like one more dt each: H step durations of
+their own (the planner's 0.1 x 4, 0.5 x 2, 1.0 x 2 s), behind a context spaced by their first duration.
+Actions are the body-frame pose changes between consecutive chosen frames, computed
 from the recorded poses, so their size scales with dt as the paper's rescaling requires.
 
 Host-side numpy over memory-mapped arrays, deterministic in (seed, stream, step); ``iterate`` prefetches
@@ -56,6 +58,7 @@ class DatasetSource:
     seed: int = 0
     camera_hz: float = 10.0
     dts: tuple[float, ...] = DTS
+    schedules: tuple[tuple[float, ...], ...] = ()
     prefetch: int = 4
     manifest: dict = field(init=False)
 
@@ -79,16 +82,26 @@ class DatasetSource:
         self.arrays = open_arrays(self.path, self.manifest)
         self._prop_mean = np.asarray(self.manifest["proprio_stats"]["mean"], np.float32)
         self._prop_std = np.asarray(self.manifest["proprio_stats"]["std"], np.float32)
-        strides = [dt * self.camera_hz for dt in self.dts]
-        if any(abs(s - round(s)) > 1e-6 or round(s) < 1 for s in strides):
-            raise ValueError(f"every dt in {self.dts} must be a whole number of {1 / self.camera_hz:.3f} s frames")
-        self.strides = tuple(int(round(s)) for s in strides)
+        t, h = cfg.context_frames, cfg.horizon
+        for sched in self.schedules:
+            if len(sched) != h:
+                raise ValueError(f"a step schedule needs H = {h} durations, got {len(sched)}: {sched}")
+        # Sampling patterns: the step durations between the T + H frames of a sample, in frames.
+        patterns = [(dt,) * (t + h - 1) for dt in self.dts]
+        patterns += [(sch[0],) * (t - 1) + tuple(sch) for sch in self.schedules]
+        frames = [[d * self.camera_hz for d in pat] for pat in patterns]
+        if any(abs(f - round(f)) > 1e-6 or round(f) < 1 for pat in frames for f in pat):
+            raise ValueError(f"every step duration in {self.dts} and {self.schedules} must be a whole number of "
+                             f"{1 / self.camera_hz:.3f} s frames")
+        self.strides = np.asarray([[int(round(f)) for f in pat] for pat in frames], np.int64)  # [patterns, T+H-1]
+        cum = np.concatenate([np.zeros((len(patterns), 1), np.int64), np.cumsum(self.strides, axis=1)], axis=1)
+        self.offsets = cum - cum[:, t - 1 : t]  # [patterns, T+H] frame offsets from the present frame
         self._splits = {name: self._anchors(name) for name in ("train", "val")}
         if not self._splits["train"][0].size:
             raise DatasetError(f"{self.path}: no training episode is long enough for a sample")
 
     def _anchors(self, split: str):
-        """Per stride: the global frame indices that can be the present frame (full context behind it,
+        """Per sampling pattern: the global frame indices that can be the present frame (full context behind it,
         at least one future frame, every context window complete), and their episode end."""
         t = self.model_cfg.context_frames
         wv = np.asarray(self.arrays["window_valid"])
@@ -98,11 +111,11 @@ class DatasetSource:
                 starts.append(ep["start"])
                 ends.append(ep["start"] + ep["frames"])
         per_stride = []
-        for s in self.strides:
+        for off in self.offsets:
             present, end = [], []
             for a, b in zip(starts, ends, strict=True):
-                idx = np.arange(a + (t - 1) * s, b - s)
-                ok = np.all([wv[idx - k * s] for k in range(t)], axis=0) if idx.size else np.zeros(0, bool)
+                idx = np.arange(a - off[0], b - off[t])
+                ok = np.all([wv[idx + off[k]] for k in range(t)], axis=0) if idx.size else np.zeros(0, bool)
                 present.append(idx[ok])
                 end.append(np.full(ok.sum(), b))
             per_stride.append((np.concatenate(present) if present else np.zeros(0, int),
@@ -111,7 +124,7 @@ class DatasetSource:
         return flat, per_stride
 
     def anchors(self, split: str) -> int:
-        """How many present frames (over all step durations) the split offers."""
+        """How many present frames (over all sampling patterns) the split offers."""
         return int(self._splits[split][0].size)
 
     @property
@@ -123,7 +136,7 @@ class DatasetSource:
                 "episodes": len(self.manifest["episodes"]), "encoder": self.manifest["encoder"]["name"]}
 
     def sample_indices(self, rng: np.random.Generator, split: str = "train"):
-        """(dt index, present frame, episode end) for one batch: one dt per sample."""
+        """(pattern index, present frame, episode end) for one batch: one dt (or schedule) per sample."""
         _, per_stride = self._splits[split]
         usable = [i for i, (p, _) in enumerate(per_stride) if p.size]
         if not usable:
@@ -144,11 +157,8 @@ class DatasetSource:
         return self._assemble(k, present, end)
 
     def _assemble(self, k, present, end) -> Batch:
-        cfg = self.model_cfg
-        t, h = cfg.context_frames, cfg.horizon
-        strides = np.asarray(self.strides)[k]
-        offsets = (np.arange(t + h) - (t - 1))[None, :] * strides[:, None]  # [B, T+H]
-        idx = present[:, None] + offsets
+        t = self.model_cfg.context_frames
+        idx = present[:, None] + self.offsets[k]  # [B, T+H]
         exists = idx < end[:, None]
         safe = np.where(exists, idx, present[:, None])
         a = self.arrays
@@ -158,11 +168,10 @@ class DatasetSource:
         tokens = np.where(exists[..., None, None], tokens, 0.0)
         proprio = np.where(exists[..., None, None], proprio, 0.0)
         poses = np.asarray(a["poses"][safe.ravel()], np.float64).reshape(*safe.shape, 3)
-        dt = (strides / self.camera_hz)[:, None]
+        dt = self.strides[k] / self.camera_hz  # [B, T+H-1]
         changes = pose_change(poses[:, :-1], poses[:, 1:])
         step_ok = exists[:, 1:]
-        actions = np.concatenate([np.where(step_ok[..., None], changes, 0.0),
-                                  np.broadcast_to(dt, step_ok.shape)[..., None]], -1)
+        actions = np.concatenate([np.where(step_ok[..., None], changes, 0.0), dt[..., None]], -1)
         fut = safe[:, t:]
         targets = np.asarray(a["targets"][fut.ravel()]).reshape(*fut.shape, -1)
         tvalid = np.asarray(a["targets_valid"][fut.ravel()]).reshape(fut.shape)
