@@ -105,3 +105,14 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 def test_no_pickle_in_checkpoint_files(tiny_train, tmp_path):
     path = checkpoint.save_checkpoint(tmp_path, tiny_train.fresh_state(), tiny_train.cfg)
     assert sorted(p.name for p in path.iterdir()) == ["meta.json", "state.safetensors"]
+
+
+def test_a_run_folder_trained_with_another_configuration_is_refused(tiny_train, tmp_path):
+    from feelwm_jax.eval import pipeline
+
+    run = tmp_path / "full"
+    pipeline.check_run_config(run, None, "tiny", "full", 8, None)  # nothing there yet
+    checkpoint.save_checkpoint(run / "checkpoints", tiny_train.fresh_state(), tiny_train.cfg)
+    pipeline.check_run_config(run, None, "tiny", "full", 8, None)  # what feelwm train would build: reusable
+    with pytest.raises(RuntimeError, match="batch_size: 8 != 16"):
+        pipeline.check_run_config(run, None, "tiny", "full", 16, None)

@@ -40,7 +40,9 @@ def _override(cfg, item: str, flag: str):
         raise SystemExit(f"error: {flag} {item!r}: {e}") from e
 
 
-def _build_config(args):
+def build_config(args):
+    """The Config ``feelwm train`` builds from its arguments: preset, variant, batch size, seed, --model and
+    --train-config overrides, and the proprio shape of --dataset."""
     from feelwm_jax.config import get_preset
 
     cfg = get_preset(args.preset)
@@ -133,7 +135,7 @@ def cmd_train(args) -> int:
     if args.steps < 1:
         print("error: --steps must be >= 1", file=sys.stderr)
         return 2
-    cfg = _build_config(args)
+    cfg = build_config(args)
     out = Path(args.out)
     ckpt_dir = out / "checkpoints"
     source, source_desc = _make_source(args, cfg)

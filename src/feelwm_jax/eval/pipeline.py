@@ -45,6 +45,7 @@ def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int |
     out = {}
     for v in variants:
         run = runs_dir / v
+        check_run_config(run, dataset, preset, v, batch_size, seed)
         summary = run / "summary.json"
         if summary.exists() and json.loads(summary.read_text()).get("steps") == steps:
             log(f"[train] reusing {run} ({steps} steps)")
@@ -65,6 +66,27 @@ def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int |
         log(f"[train] {v} done in {time.perf_counter() - t0:.0f} s")
         out[v] = run
     return out
+
+
+def check_run_config(run, dataset, preset: str, variant: str, batch_size: int | None, seed: int | None) -> None:
+    """Refuse a run folder whose checkpoints hold another configuration than ``feelwm train`` would build now
+    (a changed default or preset), instead of silently reusing or resuming a different model."""
+    import argparse
+
+    from feelwm_jax import checkpoint
+    from feelwm_jax.cli import build_config
+    from feelwm_jax.config import config_diff
+
+    latest = checkpoint.latest_checkpoint(Path(run) / "checkpoints")
+    if latest is None:
+        return
+    want = build_config(argparse.Namespace(preset=preset, variant=variant, batch_size=batch_size, seed=seed,
+                                           dataset=None if dataset is None else str(dataset)))
+    diff = [line for line in config_diff(checkpoint.load_config(latest).to_dict(), want.to_dict())
+            if not line.startswith("name:")]
+    if diff:
+        raise RuntimeError(f"{run} was trained with another configuration than preset {preset} gives now; move it "
+                           "away or choose another runs folder:\n  " + "\n  ".join(diff))
 
 
 def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
