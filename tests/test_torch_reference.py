@@ -21,12 +21,14 @@ def _t(x):
 def _params(cfg):
     params = jax.jit(model.init_params, static_argnums=1)(jax.random.key(0), cfg)
     params["film"]["fc2"]["w"] = 0.1 * jax.random.normal(jax.random.key(1), params["film"]["fc2"]["w"].shape)
+    if cfg.action_blocks:  # zero at init: give the per-block action conditioning something to compute
+        params["blocks"]["ada"]["w"] = 0.1 * jax.random.normal(jax.random.key(3), params["blocks"]["ada"]["w"].shape)
     return params
 
 
-@pytest.mark.parametrize("action_input", ["increments", "rates"])
-def test_step_and_proprio_encoder_match_jax(tiny_cfg, action_input):
-    cfg = dataclasses.replace(tiny_cfg.model, action_input=action_input)
+@pytest.mark.parametrize("action_input,action_blocks", [("increments", False), ("rates", False), ("increments", True)])
+def test_step_and_proprio_encoder_match_jax(tiny_cfg, action_input, action_blocks):
+    cfg = dataclasses.replace(tiny_cfg.model, action_input=action_input, action_blocks=action_blocks)
     params = _params(cfg)
     ref = TorchFeelWM(jax.device_get(params), cfg)
     t = cfg.context_frames

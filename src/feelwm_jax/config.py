@@ -195,10 +195,12 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
-        # Configs stored before head_coupling / residual_tokens existed: the paper's joint heads, direct tokens.
+        # Configs stored before head_coupling / residual_tokens / action_blocks / step_schedules_s existed: the
+        # paper's joint heads, direct tokens, input-only action conditioning and single-dt samples.
+        legacy_model = {"head_coupling": "joint", "residual_tokens": False, "action_blocks": False}
         return cls(
-            model=_dataclass_from_dict(ModelConfig, {"head_coupling": "joint", "residual_tokens": False, **d["model"]}),
-            train=_dataclass_from_dict(TrainConfig, d["train"]),
+            model=_dataclass_from_dict(ModelConfig, {**legacy_model, **d["model"]}),
+            train=_dataclass_from_dict(TrainConfig, {"step_schedules_s": (), **d["train"]}),
             name=d.get("name", "custom"),
         )
 

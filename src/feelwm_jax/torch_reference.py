@@ -60,14 +60,17 @@ class Block(nn.Module):
         self.norm1, self.norm2 = _layernorm(p["norm1"], cfg.layer_norm_eps), _layernorm(p["norm2"], cfg.layer_norm_eps)
         self.q, self.k, self.v, self.o = (_linear(p["attn"][n]) for n in "qkvo")
         self.mlp = MLP(p["mlp"])
+        self.ada = _linear(p["ada"]) if cfg.action_blocks else None
 
-    def forward(self, x, mask):  # x [B, L, D], mask [L, L] bool
+    def forward(self, x, mask, act_emb=None):  # x [B, L, D], mask [L, L] bool, act_emb [B, L, D] per token
         b, length, d = x.shape
-        h = self.norm1(x)
+        shift1, scale1, shift2, scale2 = (None,) * 4 if self.ada is None else self.ada(act_emb).chunk(4, dim=-1)
+        mod = lambda h, shift, scale: h if shift is None else h * (1 + scale) + shift
+        h = mod(self.norm1(x), shift1, scale1)
         split = lambda t: t.view(b, length, self.heads, d // self.heads).transpose(1, 2)
         a = F.scaled_dot_product_attention(split(self.q(h)), split(self.k(h)), split(self.v(h)), attn_mask=mask)
         x = x + self.o(a.transpose(1, 2).reshape(b, length, d))
-        return x + self.mlp(self.norm2(x))
+        return x + self.mlp(mod(self.norm2(x), shift2, scale2))
 
 
 class ProprioEncoder(nn.Module):
@@ -100,8 +103,6 @@ class TorchFeelWM(nn.Module):
         super().__init__()
         if cfg.resampler_latents:
             raise NotImplementedError("the PyTorch reference does not mirror the perceiver resampler")
-        if cfg.action_blocks:
-            raise NotImplementedError("the PyTorch reference does not mirror the per-block action conditioning")
         self.cfg = cfg
         eps = cfg.layer_norm_eps
         self.film_fc1, self.film_fc2 = _linear(params["film"]["fc1"]), _linear(params["film"]["fc2"])
@@ -120,6 +121,7 @@ class TorchFeelWM(nn.Module):
             self.prop_mlp = MLP(heads["head_proprio"]["mlp"])
             self.risk_norm = _layernorm(heads["head_risk"]["norm"], eps)
             self.risk_mlp = MLP(heads["head_risk"]["mlp"])
+        self.action_embed = MLP(params["action_embed"]) if cfg.action_blocks else None
         if cfg.proprio_input:
             self.proprio_enc = ProprioEncoder(params["proprio_enc"], cfg)
             self.feedback = _linear(params["feedback"])
@@ -130,15 +132,19 @@ class TorchFeelWM(nn.Module):
     def step(self, tokens, cond, actions):
         """tokens [B, T, N, E], cond [B, T, Pe] | None, actions [B, T, 4] -> next tokens, proprio, risk."""
         b, t, n, e = tokens.shape
+        dt = actions[..., 3:]
+        act_emb = None
+        if self.action_embed is not None:  # each frame's action embedding, repeated over its tokens
+            feats = torch.cat([actions[..., :3] / dt.clamp_min(1e-3), dt, actions[..., :3]], dim=-1)
+            act_emb = self.action_embed(feats).repeat_interleave(n, dim=1)  # [B, T*N, D]
         if self.cfg.action_input == "rates":
-            dt = actions[..., 3:]
             actions = torch.cat([actions[..., :3] / dt.clamp_min(1e-3), dt], dim=-1)
         c = actions if cond is None else torch.cat([actions, cond], dim=-1)
         gamma, beta = self.film_fc2(F.gelu(self.film_fc1(c), approximate="tanh")).unsqueeze(2).chunk(2, dim=-1)
         x = self.in_proj(tokens * (1 + gamma) + beta) + self.emb_spatial + self.emb_temporal[:, None]
         x = x.reshape(b, t * n, -1)
         for block in self.blocks:
-            x = block(x, self.mask)
+            x = block(x, self.mask, act_emb)
         h = self.final_norm(x).reshape(b, t, n, -1)[:, -1]
         next_tokens = self.vis_out(self.vis_norm(h))
         if self.cfg.residual_tokens:
