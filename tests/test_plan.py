@@ -217,12 +217,12 @@ def test_nan_candidates_rank_last():
 # ---- the real world model ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("variant,residual,action_input", [
-    ("visual", True, "increments"), ("noprop", True, "increments"), ("full", True, "increments"),
-    ("full", False, "increments"), ("full", True, "rates")])
-def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, residual, action_input):
+@pytest.mark.parametrize("variant,residual,action_input,blocks", [
+    ("visual", True, "increments", True), ("noprop", True, "increments", True), ("full", True, "increments", True),
+    ("full", False, "increments", True), ("full", True, "rates", True), ("full", True, "increments", False)])
+def test_fast_candidate_rollout_equals_plain(tiny_cfg, tiny_params, variant, residual, action_input, blocks):
     cfg = dataclasses.replace(tiny_cfg.model.with_variant(variant), residual_tokens=residual,
-                              action_input=action_input)
+                              action_input=action_input, action_blocks=blocks)
     params = dict(tiny_params[variant])
     params["film"] = {**params["film"], "fc2": {**params["film"]["fc2"]}}
     params["film"]["fc2"]["w"] = 0.1 * jax.random.normal(jax.random.key(9), params["film"]["fc2"]["w"].shape)

@@ -73,10 +73,12 @@ class ModelConfig:
     # dpsi/dt, dt; the paper rescales increments "to preserve their rates"). Increments of a 0.1 s step are
     # ~0.05 (m, rad) against an O(1) proprio embedding in the same FiLM input.
     action_input: str = "increments"
-    # Also condition every transformer block on each frame's action (ours, off = the paper): an action
-    # embedding shifts and scales both layer norms of each block for that frame's tokens (adaLN,
-    # zero-initialised, so the model starts as without it), as NWM conditions every block.
-    action_blocks: bool = False
+    # Also condition every transformer block on each frame's action (ours, the default; False = the paper's
+    # FiLM of the input tokens only): an action embedding shifts and scales both layer norms of each block for
+    # that frame's tokens (adaLN, zero-initialised, so the model starts as without it), as NWM conditions
+    # every block. With the planner's step schedule below, on simulator data (README, "World-model
+    # fidelity"): action-shuffle gap 2.4 -> 30 %, candidate-ranking Spearman below 0.2 -> 0.56-0.84.
+    action_blocks: bool = True
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
 
@@ -159,9 +161,9 @@ class TrainConfig:
     prop_channel_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     physical_horizon_s: float = 1.0  # H_p: physical losses only on steps within 1 s (paper)
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
-    # H-step duration schedules drawn like one more dt each (ours; the paper draws one dt per sample):
-    # e.g. (PLANNER_STEP_DURATIONS_S,), so the model also trains on the mixed windows the planner rolls out.
-    step_schedules_s: tuple[tuple[float, ...], ...] = ()
+    # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
+    # sample): the planner's, so the model also trains on the mixed-duration windows it is asked to roll out.
+    step_schedules_s: tuple[tuple[float, ...], ...] = (PLANNER_STEP_DURATIONS_S,)
     # Teacher forcing probability: tf_start until tf_hold_frac of training, then linear to
     # tf_end at tf_decay_end_frac, then tf_end (paper: 1.0, first quarter, next half, 0.5).
     tf_start: float = 1.0
