@@ -91,8 +91,9 @@ def dropout(key, x: jax.Array, rate: float) -> jax.Array:
 
     The mask compares random bytes with the rate quantised to 1/256 (0.1 -> 26/256 = 0.1016), and the
     kept values are scaled by the quantised keep probability, so the layer stays unbiased. One threefry
-    word gives four bytes: against ``bernoulli``'s one float per element this took the `cpu` preset's
-    training step from 4.2 to 3.4 s (dropout-free: 3.45 s), measured on the 2-core CPU.
+    word gives four bytes, against ``bernoulli``'s one float per element. On the 2-core CPU one
+    measurement at the `cpu` preset gave a training step of 4.2 -> 3.4 s (dropout-free: 3.45 s), but a
+    later check at 2 layers / batch 16 saw none (1.07 s against 0.97 s, within its noise): unconfirmed.
     """
     if key is None or rate == 0.0:
         return x
