@@ -77,7 +77,8 @@ class ModelConfig:
     # FiLM of the input tokens only): an action embedding shifts and scales both layer norms of each block for
     # that frame's tokens (adaLN, zero-initialised, so the model starts as without it), as NWM conditions
     # every block. With the planner's step schedule below, on simulator data (README, "World-model
-    # fidelity"): action-shuffle gap 2.4 -> 30 %, candidate-ranking Spearman below 0.2 -> 0.56-0.84.
+    # fidelity"): action-shuffle gap 2.4 -> 30 %, Feel-WM's ranking Spearman below 0.2 -> 0.56-0.84, but
+    # measured against 600 steps of the paper's pathway; not yet separated from training length.
     action_blocks: bool = True
     resampler_latents: int = 0  # M > 0: perceiver resampler N -> M tokens per frame (onboard: 32)
     layer_norm_eps: float = 1e-5
