@@ -60,6 +60,14 @@ def test_ranking_summary_on_toy_rollouts():
     rand = cf.ranking_summary(predicted("random"), true)
     assert abs(rand["spearman"]) < 0.25, rand
     assert len(rand["spearman_per_state"]) == 6
+    # Heading bias: a model whose ranking prefers the candidates that turn most to the left, against a truth
+    # that prefers driving straight, puts its elites left of the true ones.
+    turn = np.stack([np.asarray(jnp.sum(a[..., 2], -1)) for a in actions])
+    straight = -np.abs(turn)
+    assert cf.ranking_summary(straight, straight, turn=turn)["heading_bias_rad"] == pytest.approx(0.0)
+    left = cf.ranking_summary(turn, straight, turn=turn)
+    assert left["heading_bias_rad"] > 0.3 and len(left["heading_bias_per_state"]) == 6
+    assert cf.ranking_summary(-turn, straight, turn=turn)["heading_bias_rad"] < -0.3
     risk = cf.risk_summary(np.linspace(0, 1, 12).reshape(2, 6), np.arange(12).reshape(2, 6) >= 9)
     assert risk["risk_auc"] == 1.0 and risk["risk_counts"] == {"failing": 3, "safe": 9}
     assert cf.risk_summary(None, np.zeros((2, 6), bool))["risk_auc"] is None
@@ -142,3 +150,18 @@ def test_fidelity_targets_are_judged_per_checkpoint():
     assert met["a"]["spearman_worst_route"] == (0.65, True) and met["a"]["risk_auc_mean"] == (0.75, True)
     assert not met["b"]["copy_ratio_at_1s"][1] and not met["b"]["shuffle_gap"][1]
     assert met["b"]["spearman_worst_route"] == (0.5, False) and met["b"]["risk_auc_mean"] == (None, False)
+
+
+def test_arc_sweep_measures_where_the_similarity_peaks():
+    pcfg = plan.PlannerConfig()
+    rates = np.asarray(cf.arc_rates(pcfg))
+    yaw = rates[:, 0, 2]
+    assert rates.shape == (pcfg.num_candidates, pcfg.horizon, 3)
+    assert yaw[0] == pcfg.rate_low[2] and yaw[-1] == pcfg.rate_high[2] and np.all(rates[..., 0] == pcfg.prior_mean[0])
+    true = np.repeat(-np.abs(yaw - 0.2)[None], 3, 0)  # the true view peaks turning 0.2 rad/s left ...
+    pred = np.repeat(-np.abs(yaw - 0.6)[None], 3, 0)  # ... the model's at 0.6 rad/s
+    got = cf.arc_summary(pred, true, yaw)
+    assert got["bias_rad_s"] == pytest.approx(0.4, abs=2.1 / len(yaw))
+    assert got["abs_error_rad_s"] == pytest.approx(got["bias_rad_s"])
+    assert np.argmax(got["curve_true_z"]) == np.argmax(true[0]) and len(got["best_yaw_rate_pred"]) == 3
+    assert cf.arc_summary(true, true, yaw)["bias_rad_s"] == 0.0

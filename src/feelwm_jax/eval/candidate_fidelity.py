@@ -11,8 +11,15 @@ action prior). For each candidate:
   the candidate is actually driven from that state (the physics of every candidate at once, as worlds).
 
 Reported per route and model: the Spearman correlation of predicted and true similarity over each state's
-candidates (averaged over states), how many of the true top-10 % the predicted top-10 % holds, and the ROC
-AUC of predicted risk for failing vs safe candidates (None when one class is missing, with the counts).
+candidates (averaged over states), how many of the true top-10 % the predicted top-10 % holds, the heading
+bias (how far, in total heading change, the predicted top-10 % turns left of the true top-10 %: a model that
+ranks well on average can still steer the CEM consistently to one side), and the ROC AUC of predicted risk
+for failing vs safe candidates (None when one class is missing, with the counts). The same states also score
+a sweep of K constant arcs (the prior's forward speed, yaw rates evenly over the planner's range), V-JEPA
+2-AC's "energy landscape": the yaw rate the model's similarity peaks at against the one the true views
+peak at, per state ("arcs"). With ``start_state`` the
+episode's first state is scored too, separately ("start"): the closed loop's first plans are made there, from
+a context of the start frame repeated with zero past actions, which driving states never show.
 """
 
 from __future__ import annotations
@@ -45,10 +52,13 @@ class CandidateFidelityConfig:
     start_lateral_m: float = 0.3
     start_yaw_rad: float = 0.1
     seed: int = 1  # the closed loop's episodes use seed 0: these states are not its starts
+    start_state: bool = True  # also score the drives' first state (reported apart as "start")
 
     def __post_init__(self):
         if self.worlds < 1 or self.snapshots < 1 or self.snapshot_every_s <= 0:
             raise ValueError(f"worlds and snapshots must be >= 1 and snapshot_every_s > 0, got {self}")
+        if self.start_lateral_m < 0 or not 0 <= self.start_yaw_rad <= np.pi:
+            raise ValueError(f"start_lateral_m must be >= 0 and start_yaw_rad in [0, pi], got {self}")
 
 
 def first_iteration_rates(key, pcfg: plan_mod.PlannerConfig, n: int) -> jax.Array:
@@ -56,6 +66,31 @@ def first_iteration_rates(key, pcfg: plan_mod.PlannerConfig, n: int) -> jax.Arra
     noise = jax.vmap(lambda k: plan_mod.sampling_noise(k, pcfg)[0])(jax.random.split(key, n))
     mean, std = jnp.asarray(pcfg.prior_mean), jnp.asarray(pcfg.prior_std)
     return jnp.clip(mean + std * noise, jnp.asarray(pcfg.rate_low), jnp.asarray(pcfg.rate_high))
+
+
+def arc_rates(pcfg: plan_mod.PlannerConfig) -> jax.Array:
+    """[K, H, 3] constant arcs: the prior's forward speed, no sideways rate, K yaw rates evenly spaced over
+    the planner's range (right turns first)."""
+    yaw = jnp.linspace(pcfg.rate_low[2], pcfg.rate_high[2], pcfg.num_candidates)
+    one = jnp.stack([jnp.full_like(yaw, pcfg.prior_mean[0]), jnp.zeros_like(yaw), yaw], -1)  # [K, 3]
+    return jnp.broadcast_to(one[:, None], (pcfg.num_candidates, pcfg.horizon, 3))
+
+
+def arc_summary(pred_sim: np.ndarray, true_sim: np.ndarray, yaw_rates: np.ndarray) -> dict:
+    """Per state [S, K] over the arc sweep: the yaw rate where predicted and true similarity peak, their
+    signed difference (rad/s, positive: the model prefers turning further left), the Spearman, and the mean
+    z-scored curves (for the plot)."""
+    z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)  # noqa: E731
+    best_p, best_t = yaw_rates[np.argmax(pred_sim, 1)], yaw_rates[np.argmax(true_sim, 1)]
+    rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
+    rho = rho[np.isfinite(rho)]
+    return {"yaw_rates": [round(float(w), 4) for w in yaw_rates],
+            "best_yaw_rate_pred": [round(float(w), 3) for w in best_p],
+            "best_yaw_rate_true": [round(float(w), 3) for w in best_t],
+            "bias_rad_s": float(np.mean(best_p - best_t)), "abs_error_rad_s": float(np.mean(np.abs(best_p - best_t))),
+            "spearman": float(rho.mean()) if rho.size else None,
+            "curve_pred_z": [round(float(v), 3) for v in z(pred_sim).mean(0)],
+            "curve_true_z": [round(float(v), 3) for v in z(true_sim).mean(0)]}
 
 
 def control_actions(rates, pcfg: plan_mod.PlannerConfig, control_dt: float) -> jax.Array:
@@ -133,14 +168,19 @@ class _Route:
             jnp.full(nk, rid, jnp.int32))
         self.encoder = encoder
         self.truth = jax.jit(self._truth)
+        self.true_similarity = jax.jit(self._true_similarity)
+
+    def _true_similarity(self, ls: LoopState, actions):
+        """True endpoint similarity [n, K] of candidates ``actions`` [n, K, H, 4] (views only, no physics)."""
+        goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        views = endpoint_views(self.views, self.encoder, pose3(ls.env.obs["pose"]), actions)
+        return jax.vmap(lambda f, g: plan_mod.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
 
     def _truth(self, ls: LoopState, actions, rates):
         """Every world's candidates [n, K]: true endpoint similarity, physics failure, and how far the physics
         ended from the kinematic endpoint (m; the controller's tracking over the plan)."""
-        goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        sim = self._true_similarity(ls, actions)
         pose = pose3(ls.env.obs["pose"])
-        views = endpoint_views(self.views, self.encoder, pose, actions)
-        sim = jax.vmap(lambda f, g: plan_mod.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
         failed, end = drive_candidates(self.physics, self.physics_base, ls.env,
                                        control_actions(rates, self.pcfg, self.env.cfg.control_dt))
         kin = ctl.compose_pose_changes(jnp.repeat(pose[:, None], actions.shape[1], axis=1), actions)
@@ -163,17 +203,26 @@ def _mean(x) -> float | None:
     return float(np.mean(x)) if np.size(x) else None
 
 
-def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: float = 0.1) -> dict:
-    """Spearman per state and the overlap of the predicted and true elite sets: [S, K] arrays."""
+def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: float = 0.1,
+                    turn: np.ndarray | None = None) -> dict:
+    """Spearman per state and the overlap of the predicted and true elite sets: [S, K] arrays. ``turn`` [S, K]:
+    each candidate's total heading change (rad, left positive), for the heading bias of the predicted elites
+    (mean turn of the predicted top minus that of the true top, per state)."""
     rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
     m = max(1, int(round(elite_fraction * pred_sim.shape[1])))
-    overlap = [len(set(np.argsort(-p)[:m]) & set(np.argsort(-t)[:m])) / m
-               for p, t in zip(pred_sim, true_sim, strict=True)]
+    top_p, top_t = np.argsort(-pred_sim, axis=1)[:, :m], np.argsort(-true_sim, axis=1)[:, :m]
+    overlap = [len(set(p) & set(t)) / m for p, t in zip(top_p, top_t, strict=True)]
     finite = rho[np.isfinite(rho)]
-    return {"spearman": float(finite.mean()) if finite.size else None,
-            "spearman_median": float(np.median(finite)) if finite.size else None,
-            "spearman_per_state": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
-            "elite_overlap": float(np.mean(overlap)), "elite_overlap_chance": m / pred_sim.shape[1]}
+    out = {"spearman": float(finite.mean()) if finite.size else None,
+           "spearman_median": float(np.median(finite)) if finite.size else None,
+           "spearman_per_state": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
+           "elite_overlap": float(np.mean(overlap)), "elite_overlap_chance": m / pred_sim.shape[1]}
+    if turn is not None and len(turn):
+        rows = np.arange(len(turn))[:, None]
+        bias = turn[rows, top_p].mean(1) - turn[rows, top_t].mean(1)
+        out |= {"heading_bias_rad": float(bias.mean()), "heading_bias_abs_rad": float(np.abs(bias).mean()),
+                "heading_bias_per_state": [round(float(b), 3) for b in bias]}
+    return out
 
 
 def risk_summary(pred_risk: np.ndarray | None, failed: np.ndarray) -> dict:
@@ -201,30 +250,55 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         predictors = {name: _predictor(r.loop, mcfg, pcfg) for name, (_, mcfg) in models.items()}
         ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
         key = jax.random.key(cfg.seed + 2)
-        true_sim, failed, tracking, pred = [], [], [], {name: ([], []) for name in models}
-        for snap in range(cfg.snapshots):
-            ls, _ = r.run((None,), ls)
+        true_sim, failed, tracking, turns, pred = [], [], [], [], {name: ([], []) for name in models}
+        start = {}
+        arcs = jnp.broadcast_to(plan_mod.to_actions(arc_rates(pcfg), pcfg), (cfg.worlds, pcfg.num_candidates,
+                                                                             pcfg.horizon, 4))
+        yaw_rates = np.asarray(arc_rates(pcfg)[:, 0, 2])
+        arc_true, arc_pred = [], {name: [] for name in models}
+        for snap in range(-1 if cfg.start_state else 0, cfg.snapshots):
+            if snap >= 0:
+                ls, _ = r.run((None,), ls)
             key, sub = jax.random.split(key)
             rates = first_iteration_rates(sub, pcfg, cfg.worlds)
             actions = plan_mod.to_actions(rates, pcfg)
             sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
+            turn = np.asarray(jax.device_get(jnp.sum(actions[..., 2], -1)))
             live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
+            preds = {name: jax.device_get(predictors[name](params, ls, actions))
+                     for name, (params, _) in models.items()}
+            a_true = np.asarray(jax.device_get(r.true_similarity(ls, arcs)))[live]
+            a_pred = {name: np.asarray(jax.device_get(predictors[name](params, ls, arcs)[0]))[live]
+                      for name, (params, _) in models.items()}
+            if snap < 0:  # the episode's first state: reported apart, not pooled with the driving states
+                start = {name: {**ranking_summary(s[live], sim[live], pcfg.elite_fraction, turn[live]),
+                                "arcs": arc_summary(a_pred[name], a_true, yaw_rates)}
+                         for name, (s, _) in preds.items()}
+                log(f"[fidelity {r.route.name}] start state: {int(live.sum())} worlds "
+                    f"({time.perf_counter() - t0:.0f} s)")
+                continue
             true_sim.append(sim[live])
             failed.append(fail[live])
             tracking.append(gap[live][~fail[live]])
-            for name, (params, _) in models.items():
-                s, risk = jax.device_get(predictors[name](params, ls, actions))
+            turns.append(turn[live])
+            arc_true.append(a_true)
+            for name, (s, risk) in preds.items():
+                arc_pred[name].append(a_pred[name])
                 pred[name][0].append(s[live])
                 pred[name][1].append(None if risk is None else risk[live])
             log(f"[fidelity {r.route.name}] state {snap + 1}/{cfg.snapshots}: {int(live.sum())} worlds, "
                 f"{int(fail[live].sum())}/{fail[live].size} candidates fail in physics "
                 f"({time.perf_counter() - t0:.0f} s)")
-        ts, fl = np.concatenate(true_sim), np.concatenate(failed)
+        ts, fl, tn = np.concatenate(true_sim), np.concatenate(failed), np.concatenate(turns)
         per_model = {}
         for name, (sims, risks) in pred.items():
             ps = np.concatenate(sims)
             rk = None if risks[0] is None else np.concatenate(risks)
-            per_model[name] = {**ranking_summary(ps, ts, pcfg.elite_fraction), **risk_summary(rk, fl)}
+            per_model[name] = {**ranking_summary(ps, ts, pcfg.elite_fraction, tn), **risk_summary(rk, fl),
+                               "arcs": arc_summary(np.concatenate(arc_pred[name]), np.concatenate(arc_true),
+                                                   yaw_rates)}
+            if name in start:
+                per_model[name]["start"] = start[name]
         out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates,
                              "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,
                              "failure_rate": float(fl.mean()) if fl.size else None,

@@ -84,7 +84,9 @@ def cmd_eval_fidelity(args) -> int:
 
     try:
         ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
-                                          snapshot_every_s=args.snapshot_every, seed=args.seed + 1)
+                                          snapshot_every_s=args.snapshot_every, seed=args.seed + 1,
+                                          start_lateral_m=args.start_lateral, start_yaw_rad=args.start_yaw,
+                                          start_state=not args.no_start_state)
         if args.batches < 1 or args.batch_size < 2:
             raise ValueError("--batches must be >= 1 and --batch-size >= 2 (the shuffle gap pairs samples)")
         models = {}
@@ -213,6 +215,11 @@ def register(sub) -> None:
     f.add_argument("--worlds", type=int, default=8, help="reference-follower drives per route")
     f.add_argument("--snapshots", type=int, default=4, help="states taken per drive")
     f.add_argument("--snapshot-every", type=float, default=4.0, help="s of driving between states")
+    f.add_argument("--start-yaw", type=float, default=0.1, help="rad: drives start turned by up to this from the "
+                   "route (uniform); larger values score states off the route's heading, where a closed loop "
+                   "that veered off plans")
+    f.add_argument("--start-lateral", type=float, default=0.3, help="m: ... and shifted sideways by up to this")
+    f.add_argument("--no-start-state", action="store_true", help="do not score the drives' first state")
     f.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=cmd_eval_fidelity)

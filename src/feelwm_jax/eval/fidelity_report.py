@@ -6,7 +6,8 @@
   risk vs physics, per route, for all checkpoints on the same states and candidates.
 
 ``OUT/fidelity.json`` holds every number (rewritten after each stage: a crash keeps what was measured),
-``OUT/fidelity_loss.png`` the per-step curves and ``OUT/fidelity_ranking.png`` the per-route Spearman.
+``OUT/fidelity_loss.png`` the per-step curves, ``OUT/fidelity_ranking.png`` the per-route Spearman and
+``OUT/fidelity_arcs.png`` the arc sweep (similarity vs yaw rate, predicted and true, driving and start states).
 """
 
 from __future__ import annotations
@@ -82,6 +83,34 @@ def plot_ranking(ranking: dict, path) -> Path:
     return Path(path)
 
 
+def plot_arcs(ranking: dict, path) -> Path:
+    """Per route: mean z-scored similarity over the arc sweep vs yaw rate, true (black) and per model, on the
+    driving states (solid) and the episode's first state (dashed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    routes = list(ranking)
+    fig, axes = plt.subplots(1, len(routes), figsize=(4.2 * len(routes), 3.4), dpi=110, squeeze=False)
+    for ax, route in zip(axes[0], routes, strict=True):
+        for i, (name, m) in enumerate(ranking[route]["models"].items()):
+            for arcs, ls, tag in ((m["arcs"], "-", "driving"), (m.get("start", {}).get("arcs"), "--", "start")):
+                if arcs is None:
+                    continue
+                if i == 0:
+                    ax.plot(arcs["yaw_rates"], arcs["curve_true_z"], color="k", ls=ls, label=f"true views, {tag}")
+                ax.plot(arcs["yaw_rates"], arcs["curve_pred_z"], color=f"C{i}", ls=ls, label=f"{name}, {tag}")
+        ax.set(title=route, xlabel="yaw rate of the arc (rad/s, left > 0)",
+               ylabel="goal similarity (z, mean over states)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
 def targets_met(offline: dict, ranking: dict) -> dict:
     """Each fidelity target of issue 13 per checkpoint: (value, met) (None where it does not apply)."""
     out = {}
@@ -139,6 +168,7 @@ def evaluate_fidelity(models: dict, routes, out, pcfg: plan_mod.PlannerConfig, r
         _write(out / "fidelity.json", result)
     if result["ranking"]:
         plot_ranking(result["ranking"], out / "fidelity_ranking.png")
+        plot_arcs(result["ranking"], out / "fidelity_arcs.png")
     result["targets_met"] = targets_met(result["offline"], result["ranking"])
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     _write(out / "fidelity.json", result)
