@@ -165,3 +165,20 @@ def test_arc_sweep_measures_where_the_similarity_peaks():
     assert got["abs_error_rad_s"] == pytest.approx(got["bias_rad_s"])
     assert np.argmax(got["curve_true_z"]) == np.argmax(true[0]) and len(got["best_yaw_rate_pred"]) == 3
     assert cf.arc_summary(true, true, yaw)["bias_rad_s"] == 0.0
+
+
+def test_score_summary_shows_a_risk_term_that_steers_the_planner_aside():
+    pcfg = plan.PlannerConfig()
+    actions = plan.to_actions(cf.first_iteration_rates(jax.random.key(1), pcfg, 4), pcfg)
+    turn = np.stack([np.asarray(jnp.sum(a[..., 2], -1)) for a in actions])
+    yaw = np.asarray(cf.arc_rates(pcfg)[:, 0, 2])
+    arcs = np.repeat(yaw[None], 4, 0)
+    straight, arc_true = -np.abs(turn), -np.abs(arcs)
+    # The goal term is right (straight ahead); the risk term, tiny in absolute size, is lower on the left.
+    risk, arc_risk = 1e-4 * (turn < 0.5), 1e-4 * (arcs < 0.5)
+    got = cf._summaries(straight, risk, straight, turn, arc_true, arc_risk, arc_true, yaw, 0.1, 1.0)
+    assert got["heading_bias_rad"] == pytest.approx(0.0) and got["arcs"]["bias_rad_s"] == 0.0
+    assert got["score"]["heading_bias_rad"] > 0.1 and got["score"]["arcs"]["bias_rad_s"] > 0.4
+    goal_only = cf._summaries(straight, risk, straight, turn, arc_true, arc_risk, arc_true, yaw, 0.1, 0.0)["score"]
+    assert goal_only["heading_bias_rad"] == pytest.approx(0.0) and goal_only["arcs"]["bias_rad_s"] == 0.0
+    assert "score" not in cf._summaries(straight, None, straight, turn, arc_true, None, arc_true, yaw, 0.1, 1.0)

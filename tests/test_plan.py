@@ -79,7 +79,8 @@ def test_risk_term_steers_around_the_hazard(toy_planner):
 
 
 def test_affine_change_of_risk_leaves_the_plan_unchanged():
-    go = lambda fn: plan.plan(fn, START, tokens_at(GOAL_XY), jax.random.key(2), 1.0, CFG)
+    paper = dataclasses.replace(CFG, risk_std_floor=0.0)  # the plain z-score, where this invariance is exact
+    go = lambda fn: plan.plan(fn, START, tokens_at(GOAL_XY), jax.random.key(2), 1.0, paper)
     base = jax.jit(lambda: go(toy_rollout))()
     scaled = jax.jit(lambda: go(lambda s, a: toy_rollout(s, a, risk_scale=7.0, risk_offset=-3.0)))()
     np.testing.assert_allclose(base.actions, scaled.actions, atol=1e-5)
@@ -93,6 +94,23 @@ def test_affine_change_of_either_term_leaves_scores_unchanged():
     np.testing.assert_allclose(plan.combine(s_goal, 0.1 * r_fail - 2.0, 0.7), base, atol=1e-4)
     assert not np.allclose(plan.combine(s_goal, r_fail**2, 0.7), base)  # a non-affine change matters
     np.testing.assert_array_equal(plan.standardize(jnp.ones(5)), np.zeros(5))  # zero std guarded
+
+
+def test_risk_std_floor_fades_out_risk_noise_and_keeps_real_risk_differences():
+    rng = np.random.default_rng(1)
+    s_goal = jnp.asarray(rng.normal(size=64))
+    noise, real = jnp.asarray(0.01 + 1e-3 * rng.random(64)), jnp.asarray(rng.random(64))
+    # Plain z-scores (the paper): risk noise of 1e-3 weighs as much as the goal term.
+    plain = plan.combine(s_goal, noise, 1.0)
+    assert np.corrcoef(plain, plan.standardize(s_goal))[0, 1] < 0.8
+    # With a floor 20x the noise's spread, the score is nearly the goal term alone ...
+    floored = plan.combine(s_goal, noise, 1.0, risk_std_floor=0.02)
+    assert np.max(np.abs(floored - plan.standardize(s_goal))) < 0.05
+    # ... while a risk spread above the floor is standardized as without it.
+    np.testing.assert_allclose(plan.combine(s_goal, real, 1.0, risk_std_floor=0.02), plan.combine(s_goal, real, 1.0),
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="risk_std_floor"):
+        plan.PlannerConfig(risk_std_floor=-1.0)
 
 
 def test_std_floor_holds():

@@ -2,7 +2,8 @@
 
     S = z(s_goal) - lambda_fail * z(r_fail)
 
-z standardizes across the candidate pool; s_goal is the mean per-patch cosine similarity between
+z standardizes across the candidate pool (the risk's spread floored at ``PlannerConfig.risk_std_floor``,
+ours: see ``combine``); s_goal is the mean per-patch cosine similarity between
 the predicted tokens at the rollout endpoint and the goal tokens; r_fail is the mean predicted
 failure probability over the rollout. The planner searches per-step *rates* (dx/dt, dy/dt,
 dpsi/dt) under a fixed step-duration schedule; a candidate's pose changes are rates x dt.
@@ -44,6 +45,11 @@ class PlannerConfig:
     prior_std: tuple[float, float, float] = (0.4, 0.02, 0.5)
     min_std: tuple[float, float, float] = (0.02, 0.005, 0.02)  # std floor
     goal_objective: str = "cosine"  # the goal term s_goal: see GOAL_OBJECTIVES (paper: "cosine")
+    # Floor of the risk term's spread in z(r_fail) (ours; 0 = the paper's plain z-score): see ``combine``.
+    # Measured (README, "Method choices"): on park, where every candidate is safe, the plain z-score let
+    # risk noise of ~1e-3 steer the plan ~0.3 rad left of what the goal term chose (closed loop progress
+    # 23 %); with 0.02 the planner follows the goal term (95 %, 4 episodes). One value tried.
+    risk_std_floor: float = 0.02
     # Correlation time (s) of the sampling noise along the horizon (AR(1) with rho = exp(-dt / tau) per step);
     # 0: independent per step. One value for all three rates, or one per rate (dx/dt, dy/dt, dpsi/dt).
     # See sampling_noise.
@@ -67,6 +73,8 @@ class PlannerConfig:
         if len(taus) != 3 or min(taus) < 0:
             raise ValueError(f"noise_correlation_s must be >= 0 (one value, or one per rate), "
                              f"got {self.noise_correlation_s}")
+        if self.risk_std_floor < 0:
+            raise ValueError(f"risk_std_floor must be >= 0, got {self.risk_std_floor}")
         if self.goal_objective not in GOAL_OBJECTIVES:
             raise ValueError(f"goal_objective must be one of {GOAL_OBJECTIVES}, got {self.goal_objective!r}")
 
@@ -132,26 +140,31 @@ def goal_score(final_tokens: jax.Array, goal_tokens: jax.Array, objective: str =
     raise ValueError(f"goal objective must be one of {GOAL_OBJECTIVES}, got {objective!r}")
 
 
-def standardize(x: jax.Array) -> jax.Array:
-    """(x - mean) / std across the pool, ignoring NaNs; all-equal pools map to 0 (no preference)."""
+def standardize(x: jax.Array, std_floor: float = 0.0) -> jax.Array:
+    """(x - mean) / max(std, std_floor) across the pool, ignoring NaNs; all-equal pools map to 0."""
     mean = jnp.nanmean(x)
-    std = jnp.nanstd(x)
+    std = jnp.maximum(jnp.nanstd(x), std_floor)
     return jnp.where(std > _EPS, (x - mean) / jnp.maximum(std, _EPS), 0.0)
 
 
-def combine(s_goal: jax.Array, r_fail: jax.Array | None, lambda_fail) -> jax.Array:
-    """S = z(s_goal) - lambda_fail z(r_fail); goal-only when r_fail is None. [K] -> [K]."""
+def combine(s_goal: jax.Array, r_fail: jax.Array | None, lambda_fail, risk_std_floor: float = 0.0) -> jax.Array:
+    """S = z(s_goal) - lambda_fail z(r_fail); goal-only when r_fail is None. [K] -> [K].
+
+    ``risk_std_floor`` (ours): z(r_fail) divides by max(std, floor). The plain z-score gives the risk term
+    unit spread whatever its size, so where every candidate is safe (predicted risks within ~1e-3 of each
+    other) the head's noise weighs as much as the goal; with a floor, risk differences well below it
+    fade out and larger ones are standardized as in the paper."""
     if r_fail is None:
         return standardize(s_goal)
-    return standardize(s_goal) - lambda_fail * standardize(r_fail)
+    return standardize(s_goal) - lambda_fail * standardize(r_fail, risk_std_floor)
 
 
-def score(final_tokens, risk, goal_tokens, lambda_fail, objective: str = "cosine"
+def score(final_tokens, risk, goal_tokens, lambda_fail, objective: str = "cosine", risk_std_floor: float = 0.0
           ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Separable score per candidate -> (score [K], s_goal [K], r_fail [K]; zeros when goal-only)."""
     s_goal = goal_score(final_tokens, goal_tokens, objective)
     r_fail = None if risk is None else jnp.mean(risk, axis=-1)
-    s = combine(s_goal, r_fail, lambda_fail)
+    s = combine(s_goal, r_fail, lambda_fail, risk_std_floor)
     return s, s_goal, jnp.zeros_like(s_goal) if r_fail is None else r_fail
 
 
@@ -237,7 +250,7 @@ def plan_batch(
     std0 = jnp.broadcast_to(jnp.asarray(cfg.prior_std), (b, h, 3))
 
     def refit(rates, final_tokens, risk, goal):  # one robot: rates [K, H, 3]
-        s, s_goal, r_fail = score(final_tokens, risk, goal, lambda_fail, cfg.goal_objective)
+        s, s_goal, r_fail = score(final_tokens, risk, goal, lambda_fail, cfg.goal_objective, cfg.risk_std_floor)
         is_nan = jnp.isnan(s)
         top, idx = jax.lax.top_k(jnp.where(is_nan, -jnp.inf, s), m)
         elites = rates[idx]  # [M, H, 3]

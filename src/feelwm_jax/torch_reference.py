@@ -182,8 +182,8 @@ def _index(tree, i):
     return np.asarray(tree)[i]
 
 
-def _standardize(x):
-    std = x.std(unbiased=False)
+def _standardize(x, std_floor: float = 0.0):
+    std = torch.clamp(x.std(unbiased=False), min=std_floor)
     return (x - x.mean()) / std if float(std) > 1e-8 else torch.zeros_like(x)
 
 
@@ -212,7 +212,7 @@ def cem_plan(model: TorchFeelWM, rollout, tokens, proprio, past_actions, goal, n
         s_goal = F.cosine_similarity(final, goal[None], dim=-1, eps=1e-8).mean(dim=-1)
         s = _standardize(s_goal)
         if risk is not None:
-            s = s - lambda_fail * _standardize(risk.mean(dim=-1))
+            s = s - lambda_fail * _standardize(risk.mean(dim=-1), pcfg.risk_std_floor)
         elites = rates[torch.topk(s, pcfg.num_elites).indices]
         mean = elites.mean(dim=0)
         std = torch.maximum(elites.std(dim=0, unbiased=False), floor)

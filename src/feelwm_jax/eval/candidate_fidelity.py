@@ -3,7 +3,9 @@
 The number that decides planning. From held-out simulator states (the privileged reference follower drives
 each route from perturbed starts; every ``snapshot_every_s`` its worlds' states, with the context the
 closed loop would hold, are taken), the planner's first CEM iteration is drawn (K candidates from the
-action prior). For each candidate:
+action prior). With ``driver`` naming one of the models, that model drives instead, planning in closed loop
+exactly as ``feelwm eval closed-loop`` does, so the states are those its own closed loop visits (off the
+reference line, with its own past actions in the context). For each candidate:
 
 * the predicted endpoint goal similarity (the model's rollout against the loop's current goal image) vs
   the true one: the view rendered at the candidate's kinematic endpoint, as the true-view oracle scores it;
@@ -53,10 +55,17 @@ class CandidateFidelityConfig:
     start_yaw_rad: float = 0.1
     seed: int = 1  # the closed loop's episodes use seed 0: these states are not its starts
     start_state: bool = True  # also score the drives' first state (reported apart as "start")
+    driver: str = "reference"  # who drives between states: the reference follower, or a model's name
+    driver_iterations: int = 2  # CEM iterations of a model driver (the closed loop's; paper: 2)
+    # The score's risk weight: the model driver plans with it, and "score" ranks the planner's whole predicted
+    # score S = z(s_goal) - lambda z(r_fail) (what the CEM selects by) against the true similarity.
+    lambda_fail: float = 1.0
 
     def __post_init__(self):
         if self.worlds < 1 or self.snapshots < 1 or self.snapshot_every_s <= 0:
             raise ValueError(f"worlds and snapshots must be >= 1 and snapshot_every_s > 0, got {self}")
+        if self.driver_iterations < 1:
+            raise ValueError(f"driver_iterations must be >= 1, got {self.driver_iterations}")
         if self.start_lateral_m < 0 or not 0 <= self.start_yaw_rad <= np.pi:
             raise ValueError(f"start_lateral_m must be >= 0 and start_yaw_rad in [0, pi], got {self}")
 
@@ -141,7 +150,7 @@ class _Route:
     """One route's reference drives, goal images, renderer and jitted pieces."""
 
     def __init__(self, route, goals, encoder, proprio_stats, pcfg, context_frames: int,
-                 cfg: CandidateFidelityConfig, env_cfg: EnvConfig | None):
+                 cfg: CandidateFidelityConfig, env_cfg: EnvConfig | None, driver: Method):
         self.route, self.cfg, self.pcfg = as_route(route), cfg, pcfg
         drive_s = cfg.snapshots * cfg.snapshot_every_s + 10 * sum(pcfg.step_durations_s)  # no timeout meanwhile
         ecfg = dataclasses.replace(env_cfg or EnvConfig(), start=self.route.name, start_mode="route_start",
@@ -155,7 +164,8 @@ class _Route:
                                     jnp.full(cfg.worlds, rid, jnp.int32))
         tokens = goals.tokens(encoder)
         g = len(goals.xy)
-        self.loop = ClosedLoop(benv, encoder, [Method("Reference follower", "reference")], [cfg.worlds], pcfg,
+        loop_pcfg = pcfg if driver.kind != "model" else dataclasses.replace(pcfg, iterations=cfg.driver_iterations)
+        self.loop = ClosedLoop(benv, encoder, [driver], [cfg.worlds], loop_pcfg,
                                LoopConfig(), np.broadcast_to(tokens, (cfg.worlds,) + tokens.shape),
                                np.broadcast_to(goals.xy, (cfg.worlds, g, 2)), np.full(cfg.worlds, g), proprio_stats,
                                context_frames=context_frames)
@@ -199,6 +209,12 @@ def _predictor(loop: ClosedLoop, mcfg, pcfg):
     return jax.jit(predict)
 
 
+def planner_score(sim: np.ndarray, risk: np.ndarray, lambda_fail: float, risk_std_floor: float = 0.0) -> np.ndarray:
+    """The CEM's score S [S, K] of each state's candidates from predicted similarity and mean risk [S, K]."""
+    fn = jax.vmap(lambda s, r: plan_mod.combine(s, r, lambda_fail, risk_std_floor))
+    return np.asarray(fn(jnp.asarray(sim), jnp.asarray(risk)))
+
+
 def _mean(x) -> float | None:
     return float(np.mean(x)) if np.size(x) else None
 
@@ -233,6 +249,20 @@ def risk_summary(pred_risk: np.ndarray | None, failed: np.ndarray) -> dict:
     return {"risk_auc": None if not np.isfinite(auc) else auc, "risk_counts": counts}
 
 
+def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates, elite_fraction,
+               lambda_fail, risk_std_floor: float = 0.0) -> dict:
+    """ranking_summary + "arcs" of the predicted similarity, and the same under "score" for the planner's score
+    (with the risk's spread: std over each state's candidates, mean over states)."""
+    out = {**ranking_summary(sim, true_sim, elite_fraction, turn), "arcs": arc_summary(arc_sim, arc_true, yaw_rates)}
+    if risk is not None:
+        score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)  # noqa: E731
+        out["score"] = {**ranking_summary(score(sim, risk), true_sim, elite_fraction, turn),
+                        "lambda_fail": lambda_fail, "risk_std_floor": risk_std_floor,
+                        "risk_mean": float(np.mean(risk)), "risk_spread": float(np.mean(np.std(risk, axis=1))),
+                        "arcs": arc_summary(score(arc_sim, arc_risk), arc_true, yaw_rates)}
+    return out
+
+
 def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats, pcfg: plan_mod.PlannerConfig,
                        cfg: CandidateFidelityConfig = CandidateFidelityConfig(), env_cfg: EnvConfig | None = None,
                        log=say) -> dict:
@@ -243,10 +273,18 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
     if len(frames) != 1:
         raise ValueError(f"the models disagree on context frames: {sorted(frames)}")
     context_frames = frames.pop()
+    if cfg.driver == "reference":
+        driver, driver_params = Method("Reference follower", "reference"), (None,)
+    elif cfg.driver in models:
+        params, mcfg = models[cfg.driver]
+        driver, driver_params = Method(cfg.driver, "model", mcfg, cfg.lambda_fail), (params,)
+    else:
+        raise ValueError(f"driver {cfg.driver!r} is neither 'reference' nor one of the models {sorted(models)}")
     out = {}
     for route in routes:
         t0 = time.perf_counter()
-        r = _Route(route, goals[as_route(route).name], encoder, proprio_stats, pcfg, context_frames, cfg, env_cfg)
+        r = _Route(route, goals[as_route(route).name], encoder, proprio_stats, pcfg, context_frames, cfg, env_cfg,
+                   driver)
         predictors = {name: _predictor(r.loop, mcfg, pcfg) for name, (_, mcfg) in models.items()}
         ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
         key = jax.random.key(cfg.seed + 2)
@@ -258,22 +296,23 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         arc_true, arc_pred = [], {name: [] for name in models}
         for snap in range(-1 if cfg.start_state else 0, cfg.snapshots):
             if snap >= 0:
-                ls, _ = r.run((None,), ls)
+                ls, _ = r.run(driver_params, ls)
             key, sub = jax.random.split(key)
             rates = first_iteration_rates(sub, pcfg, cfg.worlds)
             actions = plan_mod.to_actions(rates, pcfg)
             sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
             turn = np.asarray(jax.device_get(jnp.sum(actions[..., 2], -1)))
             live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
-            preds = {name: jax.device_get(predictors[name](params, ls, actions))
-                     for name, (params, _) in models.items()}
-            a_true = np.asarray(jax.device_get(r.true_similarity(ls, arcs)))[live]
-            a_pred = {name: np.asarray(jax.device_get(predictors[name](params, ls, arcs)[0]))[live]
-                      for name, (params, _) in models.items()}
+            keep = lambda x, live=live: None if x is None else np.asarray(x)[live]  # noqa: E731
+            preds, a_pred = {}, {}
+            for name, (params, _) in models.items():
+                preds[name] = tuple(map(keep, jax.device_get(predictors[name](params, ls, actions))))
+                a_pred[name] = tuple(map(keep, jax.device_get(predictors[name](params, ls, arcs))))
+            a_true = keep(jax.device_get(r.true_similarity(ls, arcs)))
             if snap < 0:  # the episode's first state: reported apart, not pooled with the driving states
-                start = {name: {**ranking_summary(s[live], sim[live], pcfg.elite_fraction, turn[live]),
-                                "arcs": arc_summary(a_pred[name], a_true, yaw_rates)}
-                         for name, (s, _) in preds.items()}
+                start = {name: _summaries(*preds[name], keep(sim), keep(turn), *a_pred[name], a_true, yaw_rates,
+                                          pcfg.elite_fraction, cfg.lambda_fail, pcfg.risk_std_floor)
+                         for name in models}
                 log(f"[fidelity {r.route.name}] start state: {int(live.sum())} worlds "
                     f"({time.perf_counter() - t0:.0f} s)")
                 continue
@@ -284,8 +323,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
             arc_true.append(a_true)
             for name, (s, risk) in preds.items():
                 arc_pred[name].append(a_pred[name])
-                pred[name][0].append(s[live])
-                pred[name][1].append(None if risk is None else risk[live])
+                pred[name][0].append(s)
+                pred[name][1].append(risk)
             log(f"[fidelity {r.route.name}] state {snap + 1}/{cfg.snapshots}: {int(live.sum())} worlds, "
                 f"{int(fail[live].sum())}/{fail[live].size} candidates fail in physics "
                 f"({time.perf_counter() - t0:.0f} s)")
@@ -294,12 +333,14 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         for name, (sims, risks) in pred.items():
             ps = np.concatenate(sims)
             rk = None if risks[0] is None else np.concatenate(risks)
-            per_model[name] = {**ranking_summary(ps, ts, pcfg.elite_fraction, tn), **risk_summary(rk, fl),
-                               "arcs": arc_summary(np.concatenate(arc_pred[name]), np.concatenate(arc_true),
-                                                   yaw_rates)}
+            a_s = np.concatenate([a[0] for a in arc_pred[name]])
+            a_r = None if rk is None else np.concatenate([a[1] for a in arc_pred[name]])
+            per_model[name] = {**_summaries(ps, rk, ts, tn, a_s, a_r, np.concatenate(arc_true), yaw_rates,
+                                            pcfg.elite_fraction, cfg.lambda_fail, pcfg.risk_std_floor),
+                               **risk_summary(rk, fl)}
             if name in start:
                 per_model[name]["start"] = start[name]
-        out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates,
+        out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates, "driver": driver.name,
                              "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,
                              "failure_rate": float(fl.mean()) if fl.size else None,
                              "physics_vs_kinematic_end_m": _mean(np.concatenate(tracking)), "models": per_model,
