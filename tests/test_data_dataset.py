@@ -169,26 +169,6 @@ def test_a_step_schedule_is_drawn_like_a_dt_with_its_own_durations(dataset):
         DatasetSource(dataset[0], TINY, batch_size=4, schedules=((0.1, 0.5),))
 
 
-def test_still_context_repeats_the_present_frame_with_zero_past_actions(dataset, source):
-    t = TINY.context_frames
-    plain = source.batch(2)
-    src = DatasetSource(dataset[0], TINY, batch_size=32, seed=3, still_context=0.5)
-    b = src.batch(2)
-    still = np.random.default_rng([3, 0, 2])
-    src.sample_indices(still)
-    still = still.random(32) < 0.5
-    assert 0 < still.sum() < 32
-    # The samples themselves are those of the plain source; only the chosen ones lose their past.
-    np.testing.assert_array_equal(b.tokens[:, t - 1:], plain.tokens[:, t - 1:])
-    np.testing.assert_array_equal(b.actions[~still], plain.actions[~still])
-    np.testing.assert_array_equal(b.tokens[still, : t - 1], np.repeat(plain.tokens[still, t - 1:t], t - 1, 1))
-    assert np.all(b.actions[still, : t - 1, :3] == 0) and np.all(b.actions[still, : t - 1, 3] > 0)
-    np.testing.assert_array_equal(b.actions[:, t - 1:], plain.actions[:, t - 1:])
-    np.testing.assert_array_equal(src.batch(2, stream=1).tokens, source.batch(2, stream=1).tokens)  # eval: plain
-    with pytest.raises(ValueError, match="still_context"):
-        DatasetSource(dataset[0], TINY, batch_size=4, still_context=1.5)
-
-
 def test_steps_past_the_episode_end_are_masked_not_padded(source):
     t = TINY.context_frames
     masked = 0

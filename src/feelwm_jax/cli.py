@@ -84,8 +84,7 @@ def _make_source(args, cfg):
 
         try:
             src = DatasetSource(args.dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
-                                dts=cfg.train.step_durations_s, schedules=cfg.train.step_schedules_s,
-                                still_context=cfg.train.still_context_fraction)
+                                dts=cfg.train.step_durations_s, schedules=cfg.train.step_schedules_s)
         except DatasetError as e:
             raise SystemExit(f"error: {e}") from e
         return src, src.describe()

@@ -165,9 +165,6 @@ class TrainConfig:
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
     # sample): the planner's, so the model also trains on the mixed-duration windows it is asked to roll out.
     step_schedules_s: tuple[tuple[float, ...], ...] = (PLANNER_STEP_DURATIONS_S,)
-    # Fraction of training samples whose context is the present frame repeated with zero past actions (ours):
-    # the closed loop's context when an episode starts (data.sampler.DatasetSource.still_context).
-    still_context_fraction: float = 0.0
     # Teacher forcing probability: tf_start until tf_hold_frac of training, then linear to
     # tf_end at tf_decay_end_frac, then tf_end (paper: 1.0, first quarter, next half, 0.5).
     tf_start: float = 1.0
@@ -183,8 +180,6 @@ class TrainConfig:
             raise ValueError("need 0 <= tf_hold_frac <= tf_decay_end_frac <= 1")
         if any(dt <= 0 for dt in self.step_durations_s + sum(self.step_schedules_s, ())):
             raise ValueError(f"step durations must be positive, got {self.step_durations_s} {self.step_schedules_s}")
-        if not 0.0 <= self.still_context_fraction <= 1.0:
-            raise ValueError(f"still_context_fraction must be in [0, 1], got {self.still_context_fraction}")
         if self.grad_clip_scope not in ("global", "module"):
             raise ValueError(f"grad_clip_scope must be 'global' or 'module', got {self.grad_clip_scope!r}")
 

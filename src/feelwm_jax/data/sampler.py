@@ -5,9 +5,6 @@ frame count) and a present frame with a full context of T frames spaced by dt be
 follow at the same spacing; steps past the episode's end are masked (valid = 0, arrays zero), never
 padded with copies. Optional ``schedules`` (ours) are drawn like one more dt each: H step durations of
 their own (the planner's 0.1 x 4, 0.5 x 2, 1.0 x 2 s), behind a context spaced by their first duration.
-Optional ``still_context`` (ours): that fraction of training samples sees its present frame repeated as the
-whole context with zero past actions, which is what the closed loop holds when an episode starts (the robot
-standing at its start) and what recorded driving almost never shows.
 Actions are the body-frame pose changes between consecutive chosen frames, computed
 from the recorded poses, so their size scales with dt as the paper's rescaling requires.
 
@@ -62,7 +59,6 @@ class DatasetSource:
     camera_hz: float = 10.0
     dts: tuple[float, ...] = DTS
     schedules: tuple[tuple[float, ...], ...] = ()
-    still_context: float = 0.0
     prefetch: int = 4
     manifest: dict = field(init=False)
 
@@ -87,8 +83,6 @@ class DatasetSource:
         self._prop_mean = np.asarray(self.manifest["proprio_stats"]["mean"], np.float32)
         self._prop_std = np.asarray(self.manifest["proprio_stats"]["std"], np.float32)
         t, h = cfg.context_frames, cfg.horizon
-        if not 0.0 <= self.still_context <= 1.0:
-            raise ValueError(f"still_context must be a fraction in [0, 1], got {self.still_context}")
         for sched in self.schedules:
             if len(sched) != h:
                 raise ValueError(f"a step schedule needs H = {h} durations, got {len(sched)}: {sched}")
@@ -160,15 +154,11 @@ class DatasetSource:
         rng = np.random.default_rng([self.seed, stream, step])
         split = "train" if stream == 0 else ("val" if self._splits["val"][0].size else "train")
         k, present, end = self.sample_indices(rng, split)
-        # Drawn after the samples (and only when used), so the samples of a given seed do not change with it.
-        still = rng.random(self.batch_size) < self.still_context if stream == 0 and self.still_context else None
-        return self._assemble(k, present, end, still)
+        return self._assemble(k, present, end)
 
-    def _assemble(self, k, present, end, still=None) -> Batch:
+    def _assemble(self, k, present, end) -> Batch:
         t = self.model_cfg.context_frames
         idx = present[:, None] + self.offsets[k]  # [B, T+H]
-        if still is not None:  # the present frame as the whole context: equal poses, so zero past actions
-            idx[:, :t] = np.where(still[:, None], present[:, None], idx[:, :t])
         exists = idx < end[:, None]
         safe = np.where(exists, idx, present[:, None])
         a = self.arrays
