@@ -290,9 +290,9 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         key = jax.random.key(cfg.seed + 2)
         true_sim, failed, tracking, turns, pred = [], [], [], [], {name: ([], []) for name in models}
         start = {}
-        arcs = jnp.broadcast_to(plan_mod.to_actions(arc_rates(pcfg), pcfg), (cfg.worlds, pcfg.num_candidates,
-                                                                             pcfg.horizon, 4))
-        yaw_rates = np.asarray(arc_rates(pcfg)[:, 0, 2])
+        sweep = arc_rates(pcfg)
+        arcs = jnp.broadcast_to(plan_mod.to_actions(sweep, pcfg), (cfg.worlds,) + sweep.shape[:-1] + (4,))
+        yaw_rates = np.asarray(sweep[:, 0, 2])
         arc_true, arc_pred = [], {name: [] for name in models}
         for snap in range(-1 if cfg.start_state else 0, cfg.snapshots):
             if snap >= 0:

@@ -55,9 +55,7 @@ def cmd_eval_closed_loop(args) -> int:
         params.append(None)
     loop = LoopConfig(replan_every=args.replan_every, goal_radius=args.goal_radius)
     if models:
-        pcfg = planner_for(models[0].model_cfg, args.candidates, args.iterations)
-        if args.risk_std_floor is not None:
-            pcfg = dataclasses.replace(pcfg, risk_std_floor=args.risk_std_floor)
+        pcfg = _with_risk_floor(planner_for(models[0].model_cfg, args.candidates, args.iterations), args)
     else:
         pcfg = plan.PlannerConfig(num_candidates=args.candidates, iterations=args.iterations)
     notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
@@ -99,12 +97,9 @@ def cmd_eval_fidelity(args) -> int:
             if name in models:
                 name = f"{name} #{len(models)}"
             models[name] = m
-        if args.driver not in ("reference", "model"):
-            raise ValueError(f"--driver must be 'reference' or 'model', got {args.driver!r}")
         if args.driver == "model":
             ranking = dataclasses.replace(ranking, driver=next(iter(models)))
-        pcfg = dataclasses.replace(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1),
-                                   **({} if args.risk_std_floor is None else {"risk_std_floor": args.risk_std_floor}))
+        pcfg = _with_risk_floor(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
         result = evaluate_fidelity(models, routes_for(args.route, args.until_goal), args.out, pcfg, ranking,
                                    batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
                                    seed=args.seed)
@@ -175,6 +170,11 @@ def routes_for(names, until_goal: int | None):
         raise SystemExit(f"error: {e}") from e
 
 
+def _with_risk_floor(pcfg, args):
+    """The planner config with ``--risk-std-floor`` applied when given."""
+    return pcfg if args.risk_std_floor is None else dataclasses.replace(pcfg, risk_std_floor=args.risk_std_floor)
+
+
 def _risk_floor_arg(p) -> None:
     p.add_argument("--risk-std-floor", type=float, default=None, help="floor of the risk term's spread in the "
                    "planner's score (default: plan.PlannerConfig's)")
@@ -234,9 +234,10 @@ def register(sub) -> None:
                    "that veered off plans")
     f.add_argument("--start-lateral", type=float, default=0.3, help="m: ... and shifted sideways by up to this")
     f.add_argument("--no-start-state", action="store_true", help="do not score the drives' first state")
-    f.add_argument("--driver", default="reference", help="who drives between the scored states: 'reference' (the "
-                   "reference-line follower) or 'model' (the first --ckpt, planning in closed loop as "
-                   "eval closed-loop does: the states its own closed loop visits)")
+    f.add_argument("--driver", default="reference", choices=["reference", "model"],
+                   help="who drives between the scored states: 'reference' (the reference-line follower) or "
+                   "'model' (the first --ckpt, planning in closed loop as eval closed-loop does: the states its "
+                   "own closed loop visits)")
     _risk_floor_arg(f)
     f.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
     f.add_argument("--seed", type=int, default=0)

@@ -30,6 +30,15 @@ def _write(path: Path, obj) -> None:
     tmp.replace(path)
 
 
+def _save(fig, path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_loss(offline: dict, path) -> Path:
     """Per step duration: model, shuffled-action and copy-baseline loss per horizon step, every checkpoint."""
     import matplotlib
@@ -53,10 +62,7 @@ def plot_loss(offline: dict, path) -> Path:
         ax.set(title=f"step {dt} s", xlabel="horizon step", ylabel="held-out visual loss")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def plot_ranking(ranking: dict, path) -> Path:
@@ -77,10 +83,7 @@ def plot_ranking(ranking: dict, path) -> Path:
     ax.set(ylabel="Spearman, predicted vs true\nendpoint goal similarity", ylim=(-0.2, 1.0))
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def plot_arcs(ranking: dict, path) -> Path:
@@ -105,10 +108,7 @@ def plot_arcs(ranking: dict, path) -> Path:
                ylabel="goal similarity (z, mean over states)")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def targets_met(offline: dict, ranking: dict) -> dict:
