@@ -59,6 +59,23 @@ def test_progress_only_counts_poses_near_the_route():
     assert episode_metrics(far, flat_acc(len(far)), ROUTE, corridor_m=6.0)["progress"] == pytest.approx(100.0)
 
 
+def test_closest_to_goal_and_cross_track_say_by_how_much_a_miss_missed():
+    # 2 m beside the line all the way: closest approach 2 m, mean offset 2 m
+    poses = drive(20.0, y=2.0)
+    m = episode_metrics(poses, flat_acc(len(poses)), ROUTE)
+    assert m["closest_to_goal"] == pytest.approx(2.0) and m["cross_track"] == pytest.approx(2.0)
+    # on the line: 0 m off; the arrival pose is 0.9 m short of the goal (first pose strictly inside 1 m)
+    m = episode_metrics(drive(20.0), flat_acc(201), ROUTE)
+    assert m["closest_to_goal"] == pytest.approx(0.0, abs=1e-9) and m["cross_track"] == pytest.approx(0.0)
+    # poses after a rollover do not count: it rolled at 12 s (x = 12 m), 8 m before the goal
+    m = episode_metrics(drive(20.0), flat_acc(201), ROUTE, failures={"rollover": 12.0})
+    assert m["closest_to_goal"] == pytest.approx(8.1) and m["success"] is False
+    # and success is exactly "closest < radius" under the same rules
+    for y in (0.5, 0.99, 1.0, 1.5):
+        m = episode_metrics(drive(25.0, y=y), flat_acc(251), ROUTE)
+        assert m["success"] == (m["closest_to_goal"] < 1.0)
+
+
 def test_progress_on_a_bent_reference():
     # L-shaped reference 10 m + 10 m; stopping at the corner is 50 %, 5 m up the second leg 75 %
     route = SimpleNamespace(reference=((0, 0), (10, 0), (10, 10)), goals=((10, 10),), time_limit_s=100.0)

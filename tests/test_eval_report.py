@@ -156,10 +156,12 @@ def test_report_table_rows_and_bold_best(report, results):
     assert re.fullmatch(r"50\.0 \[\d+\.\d, \d+\.\d\]", rows["visual"][0])
     assert rows["feel_nofail"][0].startswith("0.0 [")
     assert [n for n, r in rows.items() if any("**" in c for c in r)] == ["feel"]
-    assert rows["feel"][2].startswith("1.00 ±") and rows["visual"][2].startswith("2.00 ±")
-    assert rows["visual"][4] == "50.0" and rows["feel_nofail"][4] == "50.0" and rows["feel"][4] == "0.0"
-    assert rows["feel_nofail"][7] == "-" and rows["feel"][7].endswith("(n=2)")
-    assert rows["feel"][8] == "2"
+    # every feel episode succeeded: it came within the 1 m success radius of the final goal
+    assert float(rows["feel"][2].split()[0]) < 1.0 and float(rows["feel_nofail"][2].split()[0]) >= 0.0
+    assert rows["feel"][3].startswith("1.00 ±") and rows["visual"][3].startswith("2.00 ±")
+    assert rows["visual"][5] == "50.0" and rows["feel_nofail"][5] == "50.0" and rows["feel"][5] == "0.0"
+    assert rows["feel_nofail"][8] == "-" and rows["feel"][8].endswith("(n=2)")
+    assert rows["feel"][9] == "2"
     park = _rows(format_table(results[1]))
     assert list(park) == ["feel", "visual"] and park["feel"][0].startswith("**100.0**")
     assert park["visual"][0].startswith("0.0 [")

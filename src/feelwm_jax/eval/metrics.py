@@ -9,6 +9,11 @@ Per episode (:func:`episode_metrics`):
   reference polyline is projected on it (closest point), the furthest arc length reached is divided by the
   line's length; capped at 100. The corridor keeps a robot that wanders off the map's route from scoring
   the arc length of a far-away closest point (e.g. the line's end).
+* ``closest_to_goal`` -- the smallest distance (m) from the robot to the route's final goal over the poses
+  that count for ``success`` (before the first failure, within the time limit): success is exactly
+  ``closest_to_goal < success_radius``, so a miss says by how much.
+* ``cross_track`` -- mean distance (m) of the logged (x, y) from the reference polyline (closest point):
+  how far off the line the robot drove, whatever its progress.
 * ``roughness`` -- realized roughness: population std (ddof 0) of vertical acceleration ``acc_z`` (m/s^2)
   over the episode's 100 Hz samples.
 * ``yaw_vibration`` -- mean absolute heading rate (rad/s) from the logged poses: yaw is unwrapped, then
@@ -47,7 +52,7 @@ from feelwm_jax.sim.env import FAILURES
 Z95 = 1.959963984540054  # standard normal 0.975 quantile
 
 RATE_METRICS = ("success", "failure", *FAILURES)
-CONTINUOUS_METRICS = ("progress", "roughness", "yaw_vibration", "duration")
+CONTINUOUS_METRICS = ("progress", "closest_to_goal", "cross_track", "roughness", "yaw_vibration", "duration")
 
 
 # ------------------------------------------------------------------------------------------- per episode
@@ -115,6 +120,7 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
     # progress
     length = float(np.hypot(*np.diff(ref, axis=0).T).sum())
     s, off = _polyline_arclength(ref, xy)
+    cross_track = float(off.mean())
     s = s[off <= corridor_m]
     progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 and s.size else 0.0
 
@@ -122,8 +128,10 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
     ftimes = _failure_times(failures)
     first_failure = min((t for t in ftimes.values() if t is not None), default=math.inf)
     dist = np.linalg.norm(xy - goals[-1], axis=1)
-    ok = (dist < success_radius) & (times < first_failure) & (times <= time_limit + 1e-9)
+    counts = (times < first_failure) & (times <= time_limit + 1e-9)
+    ok = (dist < success_radius) & counts
     success = bool(ok.any())
+    closest = float(dist[counts].min()) if counts.any() else float(dist[0])
     time_to_goal = float(times[np.argmax(ok)]) if success else None
 
     # ride quality
@@ -131,7 +139,8 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
     yaw_u = np.unwrap(yaw)
     yaw_vibration = float(np.mean(np.abs(np.diff(yaw_u))) / dt) if len(yaw_u) > 1 else 0.0
 
-    out = {"success": success, "progress": progress, "roughness": roughness, "yaw_vibration": yaw_vibration}
+    out = {"success": success, "progress": progress, "closest_to_goal": closest, "cross_track": cross_track,
+           "roughness": roughness, "yaw_vibration": yaw_vibration}
     out.update({f: ftimes[f] is not None for f in FAILURES})
     out["failure"] = any(out[f] for f in FAILURES)
     out["time_to_goal"] = time_to_goal
