@@ -96,7 +96,22 @@ def test_every_file_is_written(report):
     assert (out / "paired_forest.mp4").stat().st_size > 0
     assert not (out / "paired_park.mp4").exists()  # no trace kept frames
     assert (out / "metrics.json").stat().st_size > 0 and path.stat().st_size > 0
-    assert not list(out.glob("*.partial"))
+    assert (out / "traces_forest.npz").stat().st_size > 0 and (out / "traces_park.npz").stat().st_size > 0
+    assert not list(out.glob("*.partial*"))
+
+
+def test_traces_file_holds_every_episode_step_by_step(report, results):
+    out, _ = report
+    for r in results:
+        with np.load(out / f"traces_{r.route}.npz") as z:
+            assert len(z["method"]) == len(r.traces) and float(z["dt"]) == pytest.approx(DT)
+            for i, t in enumerate(r.traces):
+                n = len(t.poses)
+                assert (z["method"][i], z["episode"][i], z["length"][i]) == (t.method, t.episode, n)
+                np.testing.assert_allclose(z["poses"][i, :n], t.poses, atol=1e-5)
+                np.testing.assert_allclose(z["start_pose"][i], t.start_pose, atol=1e-6)
+                assert np.isnan(z["poses"][i, n:]).all() and (z["goal_index"][i, n:] == -1).all()
+                np.testing.assert_array_equal(z["goal_index"][i, :n], t.goal_index)
 
 
 def test_trajectory_map_is_cropped_and_colored_per_method(results, terrain, monkeypatch, tmp_path):

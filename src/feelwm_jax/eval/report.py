@@ -2,8 +2,10 @@
 trajectory maps (Fig. 1 / 5), roughness profiles, a paired video and the goal images.
 
 :func:`write_report` writes into ``out_dir``: ``metrics.json``, ``report.md`` and per route
-``trajectories_{route}.png``, ``roughness_{route}.png``, ``goals_{route}.png`` and, when a trace kept camera
-frames, ``paired_{route}.mp4``. :func:`format_table` gives one route's Markdown table (for a terminal).
+``trajectories_{route}.png``, ``roughness_{route}.png``, ``goals_{route}.png``, ``traces_{route}.npz`` (every
+episode's poses, goal indices and actions, for analysis without a rerun; :func:`write_traces`) and, when a
+trace kept camera frames, ``paired_{route}.mp4``. :func:`format_table` gives one route's Markdown table (for
+a terminal).
 """
 
 from __future__ import annotations
@@ -358,6 +360,30 @@ def write_paired_video(r, path, scale: int = 4) -> Path | None:
     return write_video(frames, path, fps=1.0 / _dt(vids[0]), scale=1, labels=[t.method for t in vids])
 
 
+def write_traces(r, path) -> Path:
+    """Every episode of route result ``r`` step by step, in one compressed ``.npz``: ``method`` and
+    ``episode`` [E], ``length`` [E] (steps), ``poses`` [E, T, 6] (post-step x, y, z, roll, pitch, yaw at
+    t = dt, 2 dt, ...), ``actions`` [E, T, 4] and ``goal_index`` [E, T], padded past ``length`` with NaN
+    (poses, actions) and -1 (goal_index); ``start_pose`` [E, 3]; ``dt`` (s)."""
+    ts = list(r.traces)
+    t_max = max((len(t.poses) for t in ts), default=0)
+    poses = np.full((len(ts), t_max, 6), np.nan, np.float32)
+    actions = np.full((len(ts), t_max, 4), np.nan, np.float32)
+    goal_index = np.full((len(ts), t_max), -1, np.int32)
+    for i, t in enumerate(ts):
+        n = len(t.poses)
+        poses[i, :n], actions[i, :n], goal_index[i, :n] = t.poses[:, :6], t.actions, t.goal_index
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".partial.npz")
+    np.savez_compressed(tmp, method=np.array([t.method for t in ts], dtype=str),
+                        episode=np.array([t.episode for t in ts], np.int32),
+                        length=np.array([len(t.poses) for t in ts], np.int32),
+                        start_pose=np.array([t.start_pose for t in ts], np.float32).reshape(len(ts), 3),
+                        poses=poses, actions=actions, goal_index=goal_index, dt=np.float32(_dt(ts[0]) if ts else 0))
+    os.replace(tmp, path)
+    return path
+
+
 # ------------------------------------------------------------------------------------------------ report
 
 
@@ -401,6 +427,7 @@ def write_report(out_dir, results: list, terrain: Terrain, title: str = "Closed-
         files = [plot_trajectories(r, terrain, out / f"trajectories_{r.route}.png"),
                  plot_roughness(r, terrain, out / f"roughness_{r.route}.png"),
                  plot_goals(r.goals, out / f"goals_{r.route}.png")]
+        write_traces(r, out / f"traces_{r.route}.npz")
         video = write_paired_video(r, out / f"paired_{r.route}.mp4", video_scale)
         md += [f"## {r.route}", "", format_table(r), ""]
         md += [f"- {line}" for line in _route_notes(r)] + [""]
