@@ -4,7 +4,7 @@ reference-line follower driving the park route to its final goal (the traversal 
 import numpy as np
 import pytest
 
-from feelwm_jax.eval.goals import GoalSet, load_or_record_goals, select_goal_frames
+from feelwm_jax.eval.goals import ARRIVAL_M, GoalSet, load_or_record_goals, select_goal_frames
 from feelwm_jax.sim.routes import load_route
 
 
@@ -26,7 +26,9 @@ def park_goals(tmp_path_factory):
 def test_reference_follower_completes_the_park_route(park_goals):
     _, g = park_goals
     route = load_route("park")
-    assert np.linalg.norm(g.traversal_xy[-1] - np.asarray(route.goals[-1])) < 1.0
+    # The last goal image is the view at the final goal, not one up to the success radius short of it.
+    assert np.linalg.norm(g.traversal_xy[-1] - np.asarray(route.goals[-1])) < ARRIVAL_M
+    np.testing.assert_array_equal(g.xy[-1], g.traversal_xy[-1])
     # It stays near the safe reference line all the way.
     ref = np.asarray(route.reference)
     seg = np.linspace(0, 1, 200)[:, None]

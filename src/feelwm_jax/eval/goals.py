@@ -2,8 +2,10 @@
 
 The privileged reference-line follower (``sim.explore.reference_action``) drives each route's safe line
 once from the route start; the camera frame is kept every ``spacing_m`` metres of driven path, plus the
-frame where the traversal reached the final goal (the env ends it within ``EnvConfig.goal_radius`` of the
-final goal). Episodes then follow these goals in order (``eval.metrics.advance_goal``: the next goal once
+frame where the traversal reached the final goal. The traversal drives on until it is within
+``ARRIVAL_M`` of the final goal, not the episodes' 1 m success radius: the last goal image is the view
+at the goal, as a human driver records it, not one taken up to a metre short of it (which left a
+robot that matched that view 0.9 m from the goal on park, right at the success boundary). Episodes then follow these goals in order (``eval.metrics.advance_goal``: the next goal once
 the robot is within the loop's goal radius of the current one's recorded position).
 
 All routes are driven at once, one world each, in compiled chunks. A traversal that fails (the reference
@@ -29,6 +31,8 @@ from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
 # positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
 # lie (benchmarks/README.md, closed loop); at 3 m they stayed within ~0.8 m of it.
 GOAL_SPACING_M = 5.0
+# The recording traversal ends this close to the final goal (the env's arrival rule with this radius).
+ARRIVAL_M = 0.25
 
 
 @dataclass
@@ -80,7 +84,8 @@ def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float)
     spec, _ = load_world_spec(env_cfg.world)
     robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
     payload = json.dumps({"world": spec, "goals": route.goals, "reference": route.reference,
-                          "env": dataclasses.asdict(env_cfg), "spacing_m": spacing_m, "speed": speed},
+                          "env": dataclasses.asdict(env_cfg), "spacing_m": spacing_m, "speed": speed,
+                          "arrival_m": ARRIVAL_M},
                          sort_keys=True, default=str).encode()
     return hashlib.sha256(payload + robot).hexdigest()
 
@@ -107,7 +112,8 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     rs = [as_route(r) for r in routes]
     routes = [r.name for r in rs]
     limit = max(r.time_limit_s for r in rs)
-    cfg = dataclasses.replace(env_cfg or EnvConfig(), start="all", episode_seconds=limit)
+    cfg = dataclasses.replace(env_cfg or EnvConfig(), start="all", episode_seconds=limit,
+                              goal_radius=min(ARRIVAL_M, (env_cfg or EnvConfig()).goal_radius))
     world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), *rs)
     env = RoughTerrainEnv(cfg, num_worlds=len(routes), world=world)
     missing = [r for r in routes if r not in env.route_names]
