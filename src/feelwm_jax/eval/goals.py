@@ -5,8 +5,9 @@ once from the route start; the camera frame is kept every ``spacing_m`` metres o
 frame where the traversal reached the final goal. The traversal drives on until it is within
 ``ARRIVAL_M`` of the final goal, not the episodes' 1 m success radius: the last goal image is the view
 at the goal, as a human driver records it, not one taken up to a metre short of it (which left a
-robot that matched that view 0.9 m from the goal on park, right at the success boundary). Episodes then follow these goals in order (``eval.metrics.advance_goal``: the next goal once
-the robot is within the loop's goal radius of the current one's recorded position).
+robot that matched that view 0.9 m from the goal on park, right at the success boundary). Episodes
+then follow these goals in order (``eval.metrics.advance_goal``: the next goal once the robot is within
+the loop's goal radius of the current one's recorded position).
 
 All routes are driven at once, one world each, in compiled chunks. A traversal that fails (the reference
 line is meant to be safe) or runs out of time raises: its goals would be wrong.
