@@ -189,9 +189,9 @@ def test_oracle_completes_a_short_park_section(tmp_path):
     route = section(load_route("park"), 1)
     goals = load_or_record_goals(tmp_path, [route], log=lambda m: None)[route.name]
     enc = encoders.load(encoders.DEFAULT_CPU, grid=4, dim=64)
-    pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=16, iterations=2)
+    # The paper's planner (64 x 2). With the last goal image at the goal, 16 x 2 passed it at 1.06 m.
     res = run_route(route, [Method("True-view oracle", "oracle")], (None,), enc, (np.zeros(21), np.ones(21)), goals,
-                    1, pcfg, chunk_steps=40, log=lambda m: None)
+                    1, plan.PlannerConfig(), chunk_steps=40, log=lambda m: None)
     (trace,) = res.traces
     assert trace.end == "arrived" and trace.metrics["success"], (trace.end, trace.metrics)
     assert res.methods[0]["kind"] == "oracle" and res.methods[0]["lambda_fail"] is None
