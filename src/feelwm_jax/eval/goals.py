@@ -113,8 +113,9 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     rs = [as_route(r) for r in routes]
     routes = [r.name for r in rs]
     limit = max(r.time_limit_s for r in rs)
-    cfg = dataclasses.replace(env_cfg or EnvConfig(), start="all", episode_seconds=limit,
-                              goal_radius=min(ARRIVAL_M, (env_cfg or EnvConfig()).goal_radius))
+    env_cfg = env_cfg or EnvConfig()
+    cfg = dataclasses.replace(env_cfg, start="all", episode_seconds=limit,
+                              goal_radius=min(ARRIVAL_M, env_cfg.goal_radius))
     world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), *rs)
     env = RoughTerrainEnv(cfg, num_worlds=len(routes), world=world)
     missing = [r for r in routes if r not in env.route_names]
@@ -163,7 +164,7 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
                                  cat["rgb"][idx, w], cat["depth"][idx, w].astype(np.float32),
                                  arc[idx].astype(np.float32), float(spacing_m), xy.astype(np.float32),
                                  float(end[w] * cfg.control_dt),
-                                 world_fingerprint(rs[w], env_cfg or EnvConfig(), spacing_m, speed))
+                                 world_fingerprint(rs[w], env_cfg, spacing_m, speed))
         log(f"[goals] {name}: {len(idx)} goals every {spacing_m:g} m over {arc[-1]:.1f} m driven "
             f"in {end[w] * cfg.control_dt:.1f} s")
     return out_sets
