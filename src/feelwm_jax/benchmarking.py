@@ -109,12 +109,19 @@ def time_compiled(fn, args: tuple, iters: int, donate_first: bool = False) -> di
     return {"compile_s": compile_s, "step_s_median": float(np.median(times)), "step_s_all": times}
 
 
-def bench_train_step(presets: list[str], batch_size: int | None = None, steps: int = 5) -> dict:
-    """compile_s and steady-state samples/s of ``train_step`` per preset, with an MFU estimate."""
-    from feelwm_jax import train
+def bench_train_step(presets: list[str], batch_size: int | None = None, steps: int = 5,
+                     devices: int | None = None) -> dict:
+    """compile_s and steady-state samples/s of ``train_step`` per preset, with an MFU estimate.
+
+    ``devices`` N > 1: each preset is also timed data-parallel over N devices (``train.make_train_step``
+    with a mesh; the same global batch), in the same process, with the scaling efficiency
+    (samples/s at N) / (N x samples/s at 1). MFU stays against one device's matmul peak.
+    """
+    from feelwm_jax import parallel, train
     from feelwm_jax.synthetic import SyntheticSource
 
     peak = matmul_peak_gflops()
+    mesh = None if devices is None or devices == 1 else parallel.make_mesh(devices, parallel.DATA)
     rows = []
     for name in presets:
         progress(f"train_step: {name}")
@@ -130,7 +137,7 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
         # Forward + backward ~ 3x the forward matmul FLOPs, H steps per sample.
         flops = 3.0 * cfg.model.horizon * candidate_step_flops(cfg.model) * b
         achieved = flops / timing["step_s_median"] / 1e9
-        rows.append({
+        row = {
             "preset": name,
             "batch_size": b,
             "compile_s": round(timing["compile_s"], 3),
@@ -139,8 +146,27 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
             "model_gflop_per_step": round(flops / 1e9, 3),
             "achieved_gflops": round(achieved, 2),
             "mfu": round(achieved / peak, 3),
-        })
-    return {"benchmark": "train_step", "machine": machine(), "peak_gflops": round(peak, 2), "results": rows}
+        }
+        if mesh is not None:
+            progress(f"train_step: {name} data-parallel over {mesh.devices.size} devices")
+            parallel.check_divisible(b, mesh, "batch size")
+            sharded = train.make_train_step(cfg, optimizer, 1000, mesh)
+            state = parallel.replicate(train.init_train_state(jax.random.key(0), cfg, optimizer), mesh)
+            args = (state, parallel.shard_leading(jax.device_get(batch), mesh),
+                    parallel.replicate(jnp.float32(1.0), mesh))
+            t = time_compiled(sharded.jitted, args, steps, donate_first=True)
+            rate = b / t["step_s_median"]
+            row["sharded"] = {
+                **parallel.describe(mesh),
+                "compile_s": round(t["compile_s"], 3),
+                "step_ms_median": round(1e3 * t["step_s_median"], 2),
+                "samples_per_s": round(rate, 2),
+                "speedup_vs_one_device": round(rate / row["samples_per_s"], 3),
+                "scaling_efficiency": round(rate / row["samples_per_s"] / mesh.devices.size, 3),
+            }
+        rows.append(row)
+    return {"benchmark": "train_step", "machine": machine(), "peak_gflops": round(peak, 2), "results": rows,
+            "devices": parallel.describe(mesh)}
 
 
 def _planner_inputs(cfg: ModelConfig, envs: int, seed: int = 0):

@@ -69,11 +69,15 @@ def _versions() -> dict[str, str]:
 
 
 def save_checkpoint(directory: str | Path, state, config: Config, extra: dict | None = None, keep: int = 3) -> Path:
-    """Write ``state`` (a TrainState) and ``config`` atomically; keep the newest ``keep`` checkpoints."""
+    """Write ``state`` (a TrainState) and ``config`` atomically; keep the newest ``keep`` checkpoints.
+
+    Sharded or replicated arrays are gathered to host arrays: a checkpoint loads on any device count."""
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     step = int(state.step)
     final = directory / f"{_PREFIX}{step:08d}"
+    if jax.process_index() != 0:  # a multi-process run writes once, from process 0 (the state is replicated)
+        return final
+    directory.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=directory))
     try:
         save_file(flatten(state._asdict()), str(tmp / "state.safetensors"))

@@ -130,13 +130,24 @@ def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical:
 def cmd_train(args) -> int:
     import jax
 
-    from feelwm_jax import checkpoint, train
+    from feelwm_jax import checkpoint, parallel, train
     from feelwm_jax.losses import pos_weight_from_frequency
 
     if args.steps < 1:
         print("error: --steps must be >= 1", file=sys.stderr)
         return 2
+    try:
+        mesh = parallel.mesh_for(args.devices, parallel.DATA, args.distributed)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     cfg = build_config(args)
+    if mesh is not None:
+        try:
+            parallel.check_divisible(cfg.train.batch_size, mesh, "--batch-size")
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     ckpt_dir = out / "checkpoints"
     source, source_desc = _make_source(args, cfg)
@@ -156,13 +167,17 @@ def cmd_train(args) -> int:
             return 2
         state, meta = checkpoint.load_checkpoint(existing, cfg, jax.eval_shape(lambda: state))
         print(f"resuming from {existing} at step {int(state.step)}")
+    if mesh is not None:  # parameters and optimizer state live on every device
+        state = parallel.replicate(state, mesh)
     pos_weight = pos_weight_from_frequency(source.positive_fraction)
-    train_step = train.make_train_step(cfg, optimizer, total_steps)
-    eval_step = train.make_eval_step(cfg)
+    train_step = train.make_train_step(cfg, optimizer, total_steps, mesh)
+    eval_step = train.make_eval_step(cfg, mesh)
     physical = cfg.model.physical_heads
+    devices = parallel.describe(mesh)
+    where = "" if mesh is None else f", data-parallel over {devices['devices']} {devices['platform']} devices"
     print(f"feelwm train: preset {cfg.name}, variant {cfg.model.variant}, {total_steps} steps, "
           f"batch {cfg.train.batch_size}, positive fraction {source.positive_fraction:.3f} "
-          f"(pos_weight {pos_weight:.2f}), out {out}", flush=True)
+          f"(pos_weight {pos_weight:.2f}), out {out}{where}", flush=True)
     initial = _evaluate(eval_step, state.params, source, pos_weight, args.eval_batches, physical)
     t0 = time.perf_counter()
     start_step = int(state.step)
@@ -190,9 +205,11 @@ def cmd_train(args) -> int:
         "eval": "autoregressive rollout on held-out batches, no dropout",
         "train_loss_last": train.summarize(history).get("loss"),
         "steps_per_s_incl_compile": (len(history) / elapsed) if history else None,
+        "devices": devices,
         "checkpoint": str(checkpoint.latest_checkpoint(ckpt_dir)),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if parallel.is_writer():  # one writer in a multi-process run
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary))
     return 0
 
@@ -215,7 +232,12 @@ def cmd_bench(args) -> int:
     from feelwm_jax import benchmarking
 
     if args.bench == "train-step":
-        result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters)
+        try:
+            result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters,
+                                                   devices=args.devices)
+        except ValueError as err:  # a device count JAX does not have, or a batch it does not divide
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     else:
         result = benchmarking.bench_planner(
             args.preset, candidates=args.candidates, iterations=args.iterations, envs=args.envs, reps=args.reps,
@@ -227,6 +249,7 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from feelwm_jax import parallel
     from feelwm_jax.config import PRESETS, VARIANTS
 
     parser = argparse.ArgumentParser(prog="feelwm", description="Feel-WM world model in pure JAX")
@@ -246,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--checkpoint-every", type=int, default=500)
     t.add_argument("--eval-batches", type=int, default=4)
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    t.add_argument("--devices", type=int, default=None, help="data-parallel: " + parallel.DEVICES_HELP)
+    t.add_argument("--distributed", action="store_true", help=parallel.DISTRIBUTED_HELP)
     t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override ModelConfig fields of the preset, e.g. residual_tokens=false head_coupling=joint")
     t.add_argument("--train-config", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -263,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--presets", nargs="+", default=["tiny", "cpu"], choices=sorted(PRESETS))
     bt.add_argument("--batch-size", type=int, default=None, help="default: each preset's batch size")
     bt.add_argument("--iters", type=int, default=5, help="timed steady-state steps")
+    bt.add_argument("--devices", type=int, default=None,
+                    help="also time the data-parallel step over N devices (same process, same global batch)")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench)
     bp = bsub.add_parser("planner", help="CEM replanning speed vs a PyTorch reference, and scaling")

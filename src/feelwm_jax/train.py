@@ -17,8 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 
-from feelwm_jax import model
+from feelwm_jax import model, parallel
 from feelwm_jax.batch import Batch, check_batch
 from feelwm_jax.config import Config, TrainConfig
 from feelwm_jax.losses import total_loss
@@ -112,11 +113,15 @@ def batched_forward(params, cfg: Config, batch: Batch, teacher_force: jax.Array,
     return jax.vmap(fwd)(batch.tokens, batch.proprio, batch.actions, teacher_force, keys)
 
 
-def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_steps: int) -> Callable:
+def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_steps: int,
+                    mesh: Mesh | None = None) -> Callable:
     """Jitted ``train_step(state, batch, pos_weight) -> (state, metrics)``; donates ``state``.
 
     Non-finite losses or gradients leave the state unchanged and set ``metrics['finite']`` to 0,
     so the host can stop with the last good parameters intact.
+    With a ``mesh`` (``parallel.make_mesh``): data-parallel; each batch is split over the mesh axis (the
+    global batch is what the caller passes), the state stays replicated, and XLA averages the gradients.
+    The step's randomness is drawn for the global batch, so it matches the one-device step.
     """
     base_key = jax.random.key(cfg.train.seed)
 
@@ -150,13 +155,29 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_
         }
         return new, metrics
 
-    return jax.jit(train_step, donate_argnums=0)
+    return _place(train_step, mesh, donate=True)
 
 
-def make_eval_step(cfg: Config) -> Callable:
+def _place(step: Callable, mesh: Mesh | None, donate: bool = False) -> Callable:
+    """``step(state_or_params, batch, pos_weight)`` jitted; with a mesh, sharded as ``make_train_step`` says."""
+    if mesh is None:
+        return jax.jit(step, donate_argnums=0 if donate else ())
+    repl, split = parallel.replicated(mesh), parallel.leading(mesh)
+    jitted = jax.jit(step, in_shardings=(repl, split, repl), out_shardings=repl,
+                     donate_argnums=0 if donate else ())
+
+    def sharded(state, batch: Batch, pos_weight):
+        return jitted(state, parallel.shard_leading(batch, mesh), parallel.replicate(pos_weight, mesh))
+
+    sharded.jitted = jitted  # for compile-cache checks (one program per batch shape)
+    return sharded
+
+
+def make_eval_step(cfg: Config, mesh: Mesh | None = None) -> Callable:
     """Jitted ``eval_step(params, batch, pos_weight) -> (metrics, outputs)``.
 
-    Evaluates the rollout the planner uses: no dropout, no teacher forcing.
+    Evaluates the rollout the planner uses: no dropout, no teacher forcing. ``mesh``: as for
+    ``make_train_step`` (the outputs come back replicated).
     """
 
     def eval_step(params, batch: Batch, pos_weight):
@@ -166,7 +187,7 @@ def make_eval_step(cfg: Config) -> Callable:
         loss, terms = total_loss(outputs, batch, cfg.model, cfg.train, pos_weight)
         return {"loss": loss, **{f"loss_{k}": v for k, v in terms.items()}}, outputs
 
-    return jax.jit(eval_step)
+    return _place(eval_step, mesh)
 
 
 # ----------------------------------------------------------------------------------------------
