@@ -25,7 +25,7 @@ from pathlib import Path
 def main(argv=None) -> int:
     from feelwm_jax.config import PRESETS
     from feelwm_jax.eval import pipeline
-    from feelwm_jax.eval.cli import add_protocol_args, routes_for
+    from feelwm_jax.eval.cli import add_protocol_args, routes_for, worlds_mesh
     from feelwm_jax.eval.closed_loop import LoopConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.train_steps < 1:
         print("error: --episodes and --train-steps must be >= 1", file=sys.stderr)
         return 2
+    mesh = worlds_mesh(args)  # first: --distributed initializes JAX's multi-process runtime
     t0 = time.perf_counter()
     runs = pipeline.train_variants(args.dataset, args.runs, args.preset, args.train_steps, args.batch_size,
                                    args.seed)
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
     results = pipeline.evaluate_routes(methods, params, encoder, stats, routes, args.episodes, args.out, pcfg,
                                        loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                                        goals_dir=args.goals_dir, title="Closed-loop navigation (Table 2)",
-                                       notes=notes, time_limit_s=args.time_limit)
+                                       notes=notes, time_limit_s=args.time_limit, mesh=mesh)
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "wall_s": round(time.perf_counter() - t0),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))

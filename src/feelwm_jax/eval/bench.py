@@ -76,11 +76,11 @@ def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: st
 
 
 def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: str, candidates: int,
-                  iterations: int) -> dict:
+                  iterations: int, mesh=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from feelwm_jax import plan
+    from feelwm_jax import parallel, plan
     from feelwm_jax.benchmarking import progress
     from feelwm_jax.encoders import preprocess
 
@@ -106,9 +106,12 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
         "encoding": (jax.jit(lambda p, c, d: enc.encode(p, preprocess.rgbd(c, d))), (enc.params, rgb, depth)),
         "planning": (jax.jit(loop._replan), (params, ls0, jax.random.key(2))),
     }
+    if mesh is not None:  # the same loop with its worlds split over the mesh (ClosedLoop.place)
+        sharded = loop.with_mesh(mesh)
+        fns["loop_sharded"] = (sharded.make_run(steps), sharded.place(params, ls0))
     compiled, compile_s = {}, {}
     for name, (fn, args) in fns.items():
-        if name != "loop":
+        if name not in ("loop", "loop_sharded"):
             progress(f"[closed-loop] {worlds} worlds: compiling {name} alone")
         t0 = time.perf_counter()
         compiled[name] = fn.lower(*args).compile()
@@ -121,7 +124,7 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
     for r in range(reps):
         progress(f"[closed-loop] {worlds} worlds: timing round {r + 1}/{reps}")
         for name, (_, args) in fns.items():
-            for _ in range(1 if name == "loop" else part_reps):
+            for _ in range(1 if name.startswith("loop") else part_reps):
                 t0 = time.perf_counter()
                 jax.block_until_ready(compiled[name](*args))
                 times[name].append(time.perf_counter() - t0)
@@ -155,6 +158,22 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
         "replans_per_run": replans,
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
+    if mesh is not None:
+        one, split = (jax.device_get(compiled[n](*fns[n][1])[1]["pose"]) for n in ("loop", "loop_sharded"))
+        rate = worlds * steps / med["loop_sharded"]
+        text = compiled["loop_sharded"].as_text()
+        row["sharded"] = {
+            **parallel.describe(mesh),
+            "compile_s": round(compile_s["loop_sharded"], 2),
+            "loop_s_median": round(med["loop_sharded"], 4),
+            "env_steps_per_s": round(rate, 2),
+            "speedup_vs_one_device": round(rate / env_steps_per_s, 3),
+            "scaling_efficiency": round(rate / env_steps_per_s / mesh.devices.size, 3),
+            "pose_max_abs_diff_vs_one_device": float(np.max(np.abs(one - split))),
+            # What XLA could not partition it gathers: collectives in the compiled program.
+            "collectives": {op: text.count(f" {op}(") for op in ("all-gather", "all-reduce", "all-to-all",
+                                                                  "collective-permute")},
+        }
     row["_fixed_s"] = setup_s + sum(compile_s.values())
     progress(f"[closed-loop] {worlds} worlds: {row['env_steps_per_s']} env-steps/s "
              f"({row['loop_vs_physics_only']} of physics alone), shares {row['shares']}")
@@ -162,13 +181,18 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
 
 
 def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_reps: int = 3, preset: str = "cpu",
-                      candidates: int = 16, iterations: int = 1, budget_s: float | None = None) -> dict:
+                      candidates: int = 16, iterations: int = 1, budget_s: float | None = None,
+                      devices: int | None = None) -> dict:
     """The closed loop's env-steps/s and its time shares per world count (see the module docstring).
+
+    ``devices`` N > 1: the whole loop is also timed with its worlds split over N devices (same process, same
+    start state, alternated with the rest): env-steps/s, speedup and scaling efficiency vs one device, the
+    largest pose difference from the one-device run, and the collectives XLA put in the program.
 
     ``budget_s``: skip a world count whose run time, estimated from the largest smaller one measured
     (its setup and compile times as they were, its timed work scaled by the world ratio), exceeds it.
     """
-    from feelwm_jax import plan
+    from feelwm_jax import parallel, plan
     from feelwm_jax.benchmarking import machine, progress
     from feelwm_jax.config import get_preset
     from feelwm_jax.eval.closed_loop import LoopConfig
@@ -176,6 +200,10 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
 
     if steps < 1 or reps < 1 or part_reps < 1:
         raise ValueError("steps, reps and part_reps must be positive")
+    mesh = None if devices is None or devices == 1 else parallel.make_mesh(devices, parallel.WORLDS)
+    for w in worlds:
+        if mesh is not None:
+            parallel.check_divisible(w, mesh, "worlds")
     mcfg = get_preset(preset).model
     pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=candidates, iterations=iterations)
     ecfg = EnvConfig(start="forest", start_mode="route_start")
@@ -189,7 +217,7 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
                 rows.append({"worlds": w, "skipped": f"estimated {estimate:.0f} s > budget {budget_s:.0f} s",
                              "estimated_s": round(estimate, 1)})
                 continue
-        last = _bench_worlds(w, steps, reps, part_reps, preset, candidates, iterations)
+        last = _bench_worlds(w, steps, reps, part_reps, preset, candidates, iterations, mesh)
         rows.append(last)
     for r in rows:
         r.pop("_fixed_s", None)
@@ -201,7 +229,7 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
         "replan_every": LoopConfig().replan_every, "steps": steps, "reps": reps, "part_reps": part_reps,
         "route": ecfg.start, "start_mode": ecfg.start_mode, "substeps": ecfg.substeps,
         "control_dt_s": ecfg.control_dt, "camera": list(ecfg.camera_size), "impl": ecfg.impl,
-        "budget_s": budget_s,
+        "budget_s": budget_s, "devices": parallel.describe(mesh),
     }
     return {
         "benchmark": "closed_loop", "machine": machine(), "config": config, "rows": rows,
@@ -214,9 +242,13 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
 
 
 def cmd_bench_closed_loop(args) -> int:
-    result = bench_closed_loop(tuple(args.worlds), steps=args.steps, reps=args.reps, part_reps=args.part_reps,
-                               preset=args.preset, candidates=args.candidates, iterations=args.iterations,
-                               budget_s=args.budget_s)
+    try:
+        result = bench_closed_loop(tuple(args.worlds), steps=args.steps, reps=args.reps, part_reps=args.part_reps,
+                                   preset=args.preset, candidates=args.candidates, iterations=args.iterations,
+                                   budget_s=args.budget_s, devices=args.devices)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
 
@@ -235,6 +267,8 @@ def register_bench(bench_sub) -> None:
     b.add_argument("--iterations", type=int, default=1)
     b.add_argument("--budget-s", type=float, default=None,
                    help="skip a world count estimated (from the smaller one) to take longer than this")
+    b.add_argument("--devices", type=int, default=None, help="also time the loop with its worlds split over N "
+                   "devices (on CPU: XLA_FLAGS=--xla_force_host_platform_device_count=N)")
     b.add_argument("--json", action="store_true", help="one-line JSON")
     b.set_defaults(func=cmd_bench_closed_loop)
 

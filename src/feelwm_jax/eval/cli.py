@@ -10,13 +10,15 @@ import math
 import sys
 from pathlib import Path
 
+from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
+
 GOAL_SPACING_M = 5.0  # = eval.goals.GOAL_SPACING_M (kept here so that building the parser imports nothing heavy)
 
 
 def cmd_eval_closed_loop(args) -> int:
     import numpy as np
 
-    from feelwm_jax import encoders, plan
+    from feelwm_jax import encoders, parallel, plan
     from feelwm_jax.eval.closed_loop import LoopConfig, Method
     from feelwm_jax.eval.models import load_model
     from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
@@ -62,11 +64,19 @@ def cmd_eval_closed_loop(args) -> int:
     notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
              f"encoder: {encoder.spec.name}" + (f"; dataset {models[0].dataset}" if models else
                                                  f" ({encoder.spec.weights or 'training-free'})")]
+    mesh = worlds_mesh(args)
+    if mesh is not None:
+        try:
+            parallel.check_divisible(len(methods) * args.episodes, mesh,
+                                     f"worlds ({len(methods)} methods x {args.episodes} episodes)")
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     results = evaluate_routes(methods, tuple(params), encoder, stats,
                               routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                               goals_dir=args.goals_dir, notes=notes,
-                              time_limit_s=args.time_limit)
+                              time_limit_s=args.time_limit, mesh=mesh)
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
@@ -261,6 +271,18 @@ def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> Non
     p.add_argument("--until-goal", type=int, default=None, help="drive each route only up to this route goal "
                    "(routes.section: its reference line and goals up to there, time limit scaled by length)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--devices", type=int, default=None, help="split the worlds over devices: " + DEVICES_HELP)
+    p.add_argument("--distributed", action="store_true", help=DISTRIBUTED_HELP)
+
+
+def worlds_mesh(args):
+    """The mesh of ``--devices`` / ``--distributed`` over the worlds axis (None: one device)."""
+    from feelwm_jax import parallel
+
+    try:
+        return parallel.mesh_for(args.devices, parallel.WORLDS, args.distributed)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
 
 
 def register(sub) -> None:

@@ -24,6 +24,7 @@ and pushed into the context; the goal advances when the privileged position is s
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -31,7 +32,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
+from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.sampler import pose_change
@@ -148,12 +151,15 @@ class ClosedLoop:
     proprio_stats: (mean [C], std [C]) the models were trained with (the dataset manifest's).
     video_worlds: worlds whose camera frames go into the log (``rgb`` [steps, K, H, W, 3]).
     context_frames: frames of context to keep when no model method sets it (default 1).
+    mesh: split the worlds over its devices (``place``, ``parallel.make_mesh(N, "worlds")``): the encoder,
+    the CEM and the bookkeeping run sharded; MJX-Warp's physics and rendering run whole on every device
+    (``_on_every_device``). Results match the one-device loop to float tolerance.
     ``params`` passed to ``step``/``run``: a tuple with one entry per method (None for the controllers).
     """
 
     def __init__(self, benv: BatchedEnv, encoder, methods: Sequence[Method], worlds: Sequence[int],
                  planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals,
-                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None):
+                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None, mesh=None):
         dt = benv.env.cfg.control_dt
         if len(methods) != len(worlds) or sum(worlds) != benv.num_worlds or min(worlds) < 1:
             raise ValueError(f"worlds per method {tuple(worlds)} must be positive and sum to the env's "
@@ -191,13 +197,17 @@ class ClosedLoop:
         self.oracle_views = ViewRenderer(self.env, n_oracle * planner_cfg.num_candidates) if n_oracle else None
         speed = planner_cfg.rate_high[0] if loop_cfg.straight_speed is None else loop_cfg.straight_speed
         self.straight_speed = float(speed)
+        self.mesh = None
+        if mesh is not None:
+            parallel.check_divisible(benv.num_worlds, mesh, "worlds (methods x episodes)")
+            self.mesh = mesh
 
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
 
     def observe(self, env_state: State):
         """Encoded frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
-        rgb, depth = self.env.render_batch(env_state.data, self._rc)
+        rgb, depth = self._on_every_device(lambda d: self.env.render_batch(d, self._rc))(env_state.data)
         tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
         proprio = (env_state.obs["proprio"] - self.prop_mean) / self.prop_std
         return tokens, proprio, rgb
@@ -240,7 +250,7 @@ class ClosedLoop:
         return result.rates
 
     def _oracle_rollout(self, poses, actions):
-        return endpoint_views(self.oracle_views, self.encoder, poses, actions)
+        return self._on_every_device(lambda p, a: endpoint_views(self.oracle_views, self.encoder, p, a))(poses, actions)
 
     def _replan_oracle(self, i: int, ls: LoopState, key, warm):
         sl, n = self.slices[i], self.worlds[i]
@@ -281,7 +291,7 @@ class ClosedLoop:
         """One control step for all worlds (the scan body; also callable on its own)."""
         env = self.env
         key, k_plan = jax.random.split(ls.key)
-        state = jax.vmap(env.reset_done)(ls.env)
+        state = self._on_every_device(jax.vmap(env.reset_done))(ls.env)
         new_ep = state.info["time"] <= 0.0
         # The restarted worlds' first frame: rendered only when some world restarted this step (rare),
         # otherwise the newest context frame stands in (and is not used).
@@ -310,7 +320,7 @@ class ClosedLoop:
             kid = self.kind_id[:, None]
             reference, straight_id = METHOD_KINDS.index("reference"), METHOD_KINDS.index("straight")
             action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
-        state = jax.vmap(env.step)(state, action)
+        state = self._on_every_device(jax.vmap(env.step))(state, action)
         tokens, proprio, rgb = self.observe(state)
         push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
         xy_yaw = pose3(state.obs["pose"])
@@ -326,6 +336,36 @@ class ClosedLoop:
         if self.video_worlds:
             log["rgb"] = rgb[jnp.asarray(self.video_worlds)]
         return ls, log
+
+    def _on_every_device(self, fn):
+        """``fn`` as is on one device; with a mesh, run whole on every device (replicated in and out).
+
+        MJX-Warp's kernels are side-effecting custom calls without a sharding rule: XLA's SPMD partitioner
+        stops at them ("Side-effect HLO must have sharding"), and under ``shard_map`` its Data cannot be
+        split either (one contact buffer and counter for the whole batch, ``nworld`` and ``naconmax`` fixed
+        in the pytree). So the physics state stays replicated and each device steps and renders all
+        worlds; what follows (encoder, CEM) takes its own worlds' slice."""
+        if self.mesh is None:
+            return fn
+        return jax.shard_map(fn, mesh=self.mesh, in_specs=P(), out_specs=P(), check_vma=False)
+
+    def place(self, params, ls: LoopState):
+        """With a mesh: the loop state's per-world arrays split over its worlds axis (the physics state
+        replicated, see ``_on_every_device``) and the parameters replicated; ``run`` follows that placement."""
+        if self.mesh is None:
+            return params, ls
+        ls = parallel.shard_worlds(ls, self.mesh, self.benv.num_worlds)
+        return parallel.replicate(params, self.mesh), ls._replace(env=parallel.replicate(ls.env, self.mesh))
+
+    def with_mesh(self, mesh):
+        """The same loop with its worlds split over ``mesh`` (compiled functions are not shared)."""
+        other = copy.copy(self)
+        other.__dict__.pop("_init_jit", None)
+        other.mesh = None
+        if mesh is not None:
+            parallel.check_divisible(self.benv.num_worlds, mesh, "worlds (methods x episodes)")
+            other.mesh = mesh
+        return other
 
     def make_run(self, steps: int):
         """Jitted ``run(params, loop_state) -> (loop_state, log [steps, B, ...])``."""

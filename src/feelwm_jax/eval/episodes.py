@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
@@ -94,11 +95,12 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
               planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
               start_lateral_m: float = 0.3, start_yaw_rad: float = 0.1, chunk_steps: int = 20,
               video_episode: int | None = 0, env_cfg: EnvConfig | None = None, time_limit_s: float | None = None,
-              log=say) -> RouteResult:
+              mesh=None, log=say) -> RouteResult:
     """``episodes`` paired episodes of every method (``params``: one entry per method, None for the
     reference controllers) on one route; returns traces, per-episode metrics and their aggregates.
     ``route``: a name or a Route (e.g. a ``routes.section``). ``time_limit_s`` overrides the route's time
-    limit (episodes end there; success must come before)."""
+    limit (episodes end there; success must come before). ``mesh`` (``parallel.make_mesh(N, "worlds")``):
+    the worlds split over its devices (``ClosedLoop.place``); methods x episodes must divide evenly."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     methods = list(methods)
@@ -110,6 +112,8 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     cfg = dataclasses.replace(env_cfg or EnvConfig(), start=route_name, start_mode="route_start",
                               episode_seconds=float(route.time_limit_s))
     b = len(methods) * episodes
+    if mesh is not None:
+        parallel.check_divisible(b, mesh, f"worlds ({len(methods)} methods x {episodes} episodes)")
     t_setup = time.perf_counter()
     world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), route)
     env = RoughTerrainEnv(cfg, num_worlds=b, world=world)
@@ -125,8 +129,11 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     video = [] if video_episode is None else [m * episodes + video_episode for m in range(len(methods))]
     loop = ClosedLoop(benv, encoder, methods, [episodes] * len(methods), planner_cfg, loop_cfg,
                       np.broadcast_to(tokens, (b,) + tokens.shape), np.broadcast_to(goals.xy, (b, g, 2)),
-                      np.full(b, g), proprio_stats, video_worlds=video)
+                      np.full(b, g), proprio_stats, video_worlds=video, mesh=mesh)
+    if mesh is not None:
+        state = parallel.replicate(state, mesh)  # the physics state lives whole on every device
     ls = loop.init(state, jax.random.key(seed + 1))
+    params, ls = loop.place(params, ls)
     run = loop.make_run(chunk_steps)
     names = loop.method_of_world()
     max_steps = int(np.ceil(route.time_limit_s / dt)) + 1
@@ -140,7 +147,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     while (end_step < 0).any() and steps < max_steps:
         tc = time.perf_counter()
         ls, out = run(params, ls)
-        out = jax.device_get(out)
+        out = parallel.to_host(out)  # gathered across processes in a multi-host run
         if compile_s is None:
             compile_s = time.perf_counter() - tc
         done = out["done"] & (out["episode"] == 0)
@@ -178,6 +185,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     wall = time.perf_counter() - t0
     info = {"worlds": b, "control_steps": steps, "wall_s": round(wall, 1), "compile_s": round(compile_s or 0, 1),
             "setup_s": round(t0 - t_setup, 1), "env_steps_per_s": round(steps * b / wall, 1),
+            "devices": parallel.describe(mesh),
             "planner": dataclasses.asdict(planner_cfg), "loop": dataclasses.asdict(loop_cfg),
             "start_noise": {"lateral_m": start_lateral_m, "yaw_rad": start_yaw_rad}, "seed": seed,
             "time_limit_s": route.time_limit_s,

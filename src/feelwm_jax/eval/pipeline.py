@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
@@ -148,8 +149,9 @@ def shared_encoder(models):
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
                     goal_spacing_m: float = GOAL_SPACING_M, goals_dir=None, title: str = "Closed-loop navigation",
-                    notes=(), time_limit_s: float | None = None, log=say):
-    """Run every method on every route and write the report folder ``out``; returns the RouteResults."""
+                    notes=(), time_limit_s: float | None = None, mesh=None, log=say):
+    """Run every method on every route and write the report folder ``out``; returns the RouteResults.
+    ``mesh``: split each route's worlds over its devices (``episodes.run_route``)."""
     from feelwm_jax.eval.episodes import run_route
     from feelwm_jax.eval.goals import load_or_record_goals
     from feelwm_jax.eval.report import format_table, write_report
@@ -163,10 +165,11 @@ def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: i
     results = []
     for r in routes:
         res = run_route(r, methods, params, encoder, proprio_stats, goals[r.name], episodes, planner_cfg, loop_cfg,
-                        seed=seed, time_limit_s=time_limit_s, log=log)
+                        seed=seed, time_limit_s=time_limit_s, mesh=mesh, log=log)
         results.append(res)
-        # Written after every route, so a crash later keeps what was measured.
-        write_report(out, results, build_world().terrain, title=title, notes=list(notes))
+        # Written after every route, so a crash later keeps what was measured; by one process of a multi-host run.
+        if parallel.is_writer():
+            write_report(out, results, build_world().terrain, title=title, notes=list(notes))
         log(format_table(res))
     return results
 
