@@ -22,9 +22,30 @@ def max_diff(a, b) -> float:
                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
 
 
+def distributed_checks() -> dict:
+    """``feelwm train --distributed`` in one process, with the coordinator variables the test sets: JAX's
+    multi-process runtime comes up before any other JAX call and training runs over the global mesh.
+    Called first by ``train_checks``."""
+    from feelwm_jax import parallel
+    from feelwm_jax.cli import main
+
+    with tempfile.TemporaryDirectory() as d:
+        rc = main(DISTRIBUTED_TRAIN + ["--out", str(Path(d) / "run")])
+        summary = json.loads((Path(d) / "run" / "summary.json").read_text()) if rc == 0 else None
+        ckpts = sorted(p.name for p in (Path(d) / "run" / "checkpoints").iterdir()) if rc == 0 else []
+    again = parallel.initialize_distributed()  # idempotent
+    return {"rc": rc, "summary_devices": summary and summary["devices"], "checkpoints": ckpts,
+            "final_loss": summary and summary["final_loss"],
+            "initialized": jax.distributed.is_initialized(), "again": again}
+
+
 def train_checks() -> dict:
+    """First ``feelwm train --distributed`` (its runtime must come up before any other JAX work), then the
+    data-parallel step against the one-device step."""
     from feelwm_jax import checkpoint, config, parallel, train
     from feelwm_jax.synthetic import SyntheticSource
+
+    out = {"distributed": distributed_checks()}
 
     cfg = config.tiny()
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=8),
@@ -44,7 +65,7 @@ def train_checks() -> dict:
         s4, m4 = four(s4, jax.device_get(batch), pw)
         losses1.append(float(m1["loss"]))
         losses4.append(float(m4["loss"]))
-    out = {"devices": len(jax.devices()), "losses_one": losses1, "losses_four": losses4,
+    out |= {"devices": len(jax.devices()), "losses_one": losses1, "losses_four": losses4,
            "param_max_diff": max_diff(s1.params, s4.params),
            "param_max_abs": max(float(jnp.max(jnp.abs(x))) for x in jax.tree_util.tree_leaves(s1.params)),
            "opt_max_diff": max_diff(s1.opt_state, s4.opt_state),
@@ -118,6 +139,13 @@ def loop_checks() -> dict:
            "moved_m": float(jnp.max(jnp.linalg.norm(log1b["pose"][-1, :, :2] - log1["pose"][0, :, :2], axis=-1))),
            "state_split": ls4.tokens.sharding.spec[0] == parallel.WORLDS,
            "compiles": run4._cache_size()}
+    from feelwm_jax.eval.bench import bench_closed_loop
+
+    # The benchmark's JSON at a tiny size (the loop, its parts and the sharded loop, 4 worlds on 4 devices).
+    bench = bench_closed_loop(worlds=(4,), steps=4, reps=1, part_reps=1, preset="tiny", candidates=4,
+                              iterations=1, devices=4)
+    out["bench_row"] = bench["rows"][0]
+    out["bench_devices"] = bench["config"]["devices"]
     try:
         parallel.shard_worlds({"x": jnp.zeros((6, 2))}, mesh, 6)
         out["indivisible_error"] = None
@@ -126,23 +154,7 @@ def loop_checks() -> dict:
     return out
 
 
-def distributed_checks() -> dict:
-    """``feelwm train --distributed`` in one process, with the coordinator variables the test sets: JAX's
-    multi-process runtime comes up before any other JAX call and training runs over the global mesh."""
-    from feelwm_jax import parallel
-    from feelwm_jax.cli import main
-
-    with tempfile.TemporaryDirectory() as d:
-        rc = main(DISTRIBUTED_TRAIN + ["--out", str(Path(d) / "run")])
-        summary = json.loads((Path(d) / "run" / "summary.json").read_text()) if rc == 0 else None
-        ckpts = sorted(p.name for p in (Path(d) / "run" / "checkpoints").iterdir()) if rc == 0 else []
-    again = parallel.initialize_distributed()  # idempotent
-    return {"rc": rc, "summary_devices": summary and summary["devices"], "checkpoints": ckpts,
-            "final_loss": summary and summary["final_loss"],
-            "initialized": jax.distributed.is_initialized(), "again": again}
-
-
 if __name__ == "__main__":
-    checks = {"train": train_checks, "loop": loop_checks, "distributed": distributed_checks}
+    checks = {"train": train_checks, "loop": loop_checks}
     result = checks[sys.argv[1]]()
     print("RESULT " + json.dumps(result, default=lambda x: np.asarray(x).tolist()))

@@ -27,9 +27,17 @@ def run_checks(name: str, devices: int = 4, timeout: int = 900, **env_vars) -> d
     return json.loads(lines[-1][len("RESULT "):])
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
 def train_result():
-    return run_checks("train")
+    """One process with the coordinator variables set (a 1-process distributed run) and 4 devices."""
+    return run_checks("train", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{_free_port()}", JAX_NUM_PROCESSES="1",
+                      JAX_PROCESS_ID="0")
 
 
 def test_sharded_train_step_matches_one_device(train_result):
@@ -78,32 +86,31 @@ def test_sharded_closed_loop_gives_the_same_trajectories(loop_result):
     assert r["compiles"] == 1  # two chunks, one program
 
 
+def test_closed_loop_benchmark_reports_the_sharded_loop(loop_result):
+    row = loop_result["bench_row"]
+    assert loop_result["bench_devices"]["devices"] == 4
+    assert row["env_steps_per_s"] > 0 and set(row["shares"]) == {"physics", "rendering", "encoding", "planning",
+                                                                  "other"}
+    sharded = row["sharded"]
+    assert sharded["devices"] == 4 and sharded["env_steps_per_s"] > 0
+    assert sharded["scaling_efficiency"] == pytest.approx(sharded["speedup_vs_one_device"] / 4, abs=2e-3)
+    assert sharded["pose_max_abs_diff_vs_one_device"] < 1e-4
+
+
 def test_indivisible_world_count_is_refused(loop_result):
     msg = loop_result["indivisible_error"]
     assert msg is not None and "worlds 6 cannot be split evenly over 4 devices" in msg
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def one_process():
-    return run_checks("distributed", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{_free_port()}", JAX_NUM_PROCESSES="1",
-                      JAX_PROCESS_ID="0")
-
-
-def test_distributed_flag_in_one_process(one_process):
-    r = one_process
+def test_distributed_flag_in_one_process(train_result):
+    r = train_result["distributed"]
     assert r["rc"] == 0 and r["initialized"]
     assert r["summary_devices"]["processes"] == 1 and r["summary_devices"]["devices"] == 4  # all devices by default
     assert r["checkpoints"] == ["step_00000002"]
     assert r["again"] == {"process_index": 0, "process_count": 1, "local_devices": 4, "devices": 4}
 
 
-def test_two_processes_train_like_one(one_process, tmp_path):
+def test_two_processes_train_like_one(train_result, tmp_path):
     """Two real processes on this host (2 devices each, JAX's CPU collectives) run the same training as one
     process over 4 devices: same held-out loss, one writer of checkpoints and summary."""
     from sharded_checks import DISTRIBUTED_TRAIN
@@ -121,5 +128,5 @@ def test_two_processes_train_like_one(one_process, tmp_path):
         assert p.returncode == 0, f"process {i}:\n{out[-3000:]}"
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["devices"]["processes"] == 2 and summary["devices"]["devices"] == 4
-    assert summary["final_loss"] == pytest.approx(one_process["final_loss"], rel=1e-5)
+    assert summary["final_loss"] == pytest.approx(train_result["distributed"]["final_loss"], rel=1e-5)
     assert sorted(q.name for q in (tmp_path / "run" / "checkpoints").iterdir()) == ["step_00000002"]

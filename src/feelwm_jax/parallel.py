@@ -74,10 +74,15 @@ def replicated(mesh: Mesh) -> NamedSharding:
 
 
 def _put(x, sharding: NamedSharding):
-    """One global array with ``sharding``. One process: ``device_put`` (host data goes to each device as its
-    own slice). Several: built from this process's full copy, each process filling only its devices."""
+    """One global array with ``sharding``. One process: ``device_put`` (host data goes to each device as
+    its own slice). Several: an array that already spans them is resharded by a jitted identity; host data
+    is built from this process's full copy, each process filling its own devices."""
     if jax.process_count() == 1:
         return jax.device_put(x, sharding)
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:  # eager device_put cannot reshard it
+        return jax.jit(lambda a: a, out_shardings=sharding)(x)
+    if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):  # no host form
+        return jax.random.wrap_key_data(_put(jax.random.key_data(x), sharding), impl=jax.random.key_impl(x))
     host = np.asarray(x)
     return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
 
@@ -108,16 +113,6 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
     """Every leaf replicated on every device of the mesh."""
     sharding = replicated(mesh)
     return jax.tree_util.tree_map(lambda x: _put(x, sharding), tree)
-
-
-def to_host(tree: Any) -> Any:
-    """Host (numpy) copies of possibly sharded arrays; in a multi-process run gathered from every process
-    (every process receives the whole arrays)."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)
-    from jax.experimental import multihost_utils
-
-    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def is_writer() -> bool:

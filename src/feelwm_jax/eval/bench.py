@@ -104,7 +104,8 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
         "physics": (jax.jit(jax.vmap(env.step)), (state, action)),
         "rendering": (render, (state.data,)),
         "encoding": (jax.jit(lambda p, c, d: enc.encode(p, preprocess.rgbd(c, d))), (enc.params, rgb, depth)),
-        "planning": (jax.jit(loop._replan), (params, ls0, jax.random.key(2))),
+        # A common replan (no world restarting): every world plans from its warm start.
+        "planning": (jax.jit(loop._replan), (params, ls0, jax.random.key(2), jnp.zeros(worlds, bool))),
     }
     if mesh is not None:  # the same loop with its worlds split over the mesh (ClosedLoop.place)
         sharded = loop.with_mesh(mesh)

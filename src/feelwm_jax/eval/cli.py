@@ -276,13 +276,22 @@ def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> Non
 
 
 def worlds_mesh(args):
-    """The mesh of ``--devices`` / ``--distributed`` over the worlds axis (None: one device)."""
+    """The mesh of ``--devices`` / ``--distributed`` over the worlds axis (None: one device). A closed loop
+    runs in one process: several devices of one host are fine, several processes are refused (tried on
+    this CPU with two processes: the second process's world reset failed on an array spanning both
+    processes that reached the compiled reset as a constant; README, "Beyond one device")."""
+    import jax
+
     from feelwm_jax import parallel
 
     try:
-        return parallel.mesh_for(args.devices, parallel.WORLDS, args.distributed)
+        mesh = parallel.mesh_for(args.devices, parallel.WORLDS, args.distributed)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from e
+    if jax.process_count() > 1:
+        raise SystemExit(f"error: the closed loop runs in one process ({jax.process_count()} were started): "
+                         "use --devices on one host; multi-process closed loop is not supported yet")
+    return mesh
 
 
 def register(sub) -> None:

@@ -147,7 +147,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     while (end_step < 0).any() and steps < max_steps:
         tc = time.perf_counter()
         ls, out = run(params, ls)
-        out = parallel.to_host(out)  # gathered across processes in a multi-host run
+        out = jax.device_get(out)
         if compile_s is None:
             compile_s = time.perf_counter() - tc
         done = out["done"] & (out["episode"] == 0)

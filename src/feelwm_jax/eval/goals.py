@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax import parallel
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
 from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
@@ -194,7 +193,6 @@ def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, s
     todo = [r for r in routes if r not in have]
     if todo:
         for name, gs in record_goals([by_name[r] for r in todo], spacing_m, speed, env_cfg, log=log).items():
-            if parallel.is_writer():  # every process records the same goals; one writes them
-                gs.save(path(name))
+            gs.save(path(name))
             have[name] = gs
     return {r: have[r] for r in routes}

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
@@ -167,9 +166,8 @@ def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: i
         res = run_route(r, methods, params, encoder, proprio_stats, goals[r.name], episodes, planner_cfg, loop_cfg,
                         seed=seed, time_limit_s=time_limit_s, mesh=mesh, log=log)
         results.append(res)
-        # Written after every route, so a crash later keeps what was measured; by one process of a multi-host run.
-        if parallel.is_writer():
-            write_report(out, results, build_world().terrain, title=title, notes=list(notes))
+        # Written after every route, so a crash later keeps what was measured.
+        write_report(out, results, build_world().terrain, title=title, notes=list(notes))
         log(format_table(res))
     return results
 
