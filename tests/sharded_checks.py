@@ -142,7 +142,7 @@ def loop_checks() -> dict:
     from feelwm_jax.eval.bench import bench_closed_loop
 
     # The benchmark's JSON at a tiny size (the loop, its parts and the sharded loop, 4 worlds on 4 devices).
-    bench = bench_closed_loop(worlds=(4,), steps=4, reps=1, part_reps=1, preset="tiny", candidates=4,
+    bench = bench_closed_loop(worlds=(4,), steps=4, reps=1, part_reps=1, preset="tiny", candidates=16,
                               iterations=1, devices=4)
     out["bench_row"] = bench["rows"][0]
     out["bench_devices"] = bench["config"]["devices"]
