@@ -197,10 +197,7 @@ class ClosedLoop:
         self.oracle_views = ViewRenderer(self.env, n_oracle * planner_cfg.num_candidates) if n_oracle else None
         speed = planner_cfg.rate_high[0] if loop_cfg.straight_speed is None else loop_cfg.straight_speed
         self.straight_speed = float(speed)
-        self.mesh = None
-        if mesh is not None:
-            parallel.check_divisible(benv.num_worlds, mesh, "worlds (methods x episodes)")
-            self.mesh = mesh
+        self.mesh = self._fit(mesh)
 
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
@@ -361,11 +358,14 @@ class ClosedLoop:
         """The same loop with its worlds split over ``mesh`` (compiled functions are not shared)."""
         other = copy.copy(self)
         other.__dict__.pop("_init_jit", None)
-        other.mesh = None
+        other.mesh = self._fit(mesh)
+        return other
+
+    def _fit(self, mesh):
+        """``mesh`` once it is checked to split this loop's worlds evenly (None stays None)."""
         if mesh is not None:
             parallel.check_divisible(self.benv.num_worlds, mesh, "worlds (methods x episodes)")
-            other.mesh = mesh
-        return other
+        return mesh
 
     def make_run(self, steps: int):
         """Jitted ``run(params, loop_state) -> (loop_state, log [steps, B, ...])``."""
