@@ -1,6 +1,7 @@
 """Checkpoints: round trip, bit-identical resume, config mismatch, atomicity, bad files."""
 
 import dataclasses
+import hashlib
 import json
 
 import jax
@@ -76,6 +77,9 @@ def test_missing_unexpected_and_misshaped_keys_are_listed(tiny_train, tmp_path):
     arrays["params/extra/w"] = np.zeros(3, np.float32)
     arrays["params/final_norm/scale"] = np.zeros(5, np.float32)
     save_file(arrays, str(path / "state.safetensors"))
+    meta = json.loads((path / "meta.json").read_text())  # re-stamp the hash: the file is edited, not damaged
+    meta["state_sha256"] = hashlib.sha256((path / "state.safetensors").read_bytes()).hexdigest()
+    (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError) as err:
         checkpoint.load_checkpoint(path, tiny_train.cfg, jax.eval_shape(tiny_train.fresh_state))
     msg = str(err.value)
@@ -116,3 +120,39 @@ def test_a_run_folder_trained_with_another_configuration_is_refused(tiny_train, 
     pipeline.check_run_config(run, None, "tiny", "full", 8, None)  # what feelwm train would build: reusable
     with pytest.raises(RuntimeError, match="batch_size: 8 != 16"):
         pipeline.check_run_config(run, None, "tiny", "full", 16, None)
+
+
+def test_a_damaged_checkpoint_is_found_and_skipped(tiny_train, tmp_path):
+    state = tiny_train.fresh_state()
+    for step in (1, 2, 3):
+        checkpoint.save_checkpoint(tmp_path, train.TrainState(state.params, state.opt_state, jnp.int32(step)),
+                                   tiny_train.cfg)
+    template = jax.eval_shape(tiny_train.fresh_state)
+    newest = tmp_path / "step_00000003" / "state.safetensors"
+    intact = newest.read_bytes()
+    # One flipped byte deep inside the arrays: safetensors would load it silently; the hash does not.
+    flipped = bytearray(intact)
+    flipped[-5] ^= 0xFF
+    newest.write_bytes(bytes(flipped))
+    with pytest.raises(checkpoint.DamagedCheckpointError, match="does not match the SHA-256"):
+        checkpoint.load_checkpoint(newest.parent, tiny_train.cfg, template)
+    with pytest.raises(checkpoint.DamagedCheckpointError):
+        checkpoint.load_params(newest.parent)
+    newest.write_bytes(intact[: len(intact) // 2])
+    with pytest.warns(UserWarning, match="step_00000003 is damaged.*falling back to step_00000002"):
+        assert checkpoint.latest_intact_checkpoint(tmp_path).name == "step_00000002"
+    assert checkpoint.latest_checkpoint(tmp_path).name == "step_00000003"  # still there, still counted
+    (tmp_path / "step_00000002" / "state.safetensors").unlink()
+    with pytest.warns(UserWarning, match="state.safetensors is missing"):
+        assert checkpoint.latest_intact_checkpoint(tmp_path).name == "step_00000001"
+
+    # Checkpoints from before the hash was recorded are checked by reading them.
+    meta = json.loads((newest.parent / "meta.json").read_text())
+    del meta["state_sha256"]
+    (newest.parent / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(checkpoint.DamagedCheckpointError, match="cannot be read"):
+        checkpoint.verify_checkpoint(newest.parent)
+    (tmp_path / "step_00000001" / "state.safetensors").write_bytes(b"")
+    with pytest.raises(checkpoint.DamagedCheckpointError, match="none of the 3 checkpoints"):
+        checkpoint.latest_intact_checkpoint(tmp_path)
+    assert checkpoint.latest_intact_checkpoint(tmp_path / "empty") is None

@@ -1,7 +1,6 @@
 """`feelwm train --synthetic` end to end: progress, final JSON, checkpoints, resume."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -33,9 +32,11 @@ def test_train_synthetic_resume_and_refusals(tmp_path, capsys):
     assert main(args) == 2
     assert "pass --resume" in capsys.readouterr().err
 
-    # Crash after step 40: the resumed run reproduces the uninterrupted step-60 checkpoint exactly.
-    shutil.rmtree(run / "checkpoints" / "step_00000060")
-    assert main(args + ["--resume"]) == 0
+    # The step-60 arrays cut in half (a crash or a full disk after the write): the resume warns, falls back
+    # to step 40 and reproduces the uninterrupted step-60 checkpoint exactly.
+    _cut_in_half(run / "checkpoints" / "step_00000060")
+    with pytest.warns(UserWarning, match="step_00000060 is damaged.*falling back to step_00000040"):
+        assert main(args + ["--resume"]) == 0
     out = capsys.readouterr().out
     assert "resuming from" in out and "step_00000040" in out
     again = load_file(str(run / "checkpoints" / "step_00000060" / "state.safetensors"))
@@ -46,6 +47,32 @@ def test_train_synthetic_resume_and_refusals(tmp_path, capsys):
     # Resuming with another total step count would change the schedules: refused.
     assert main(args[:4] + ["--steps", "61"] + args[6:] + ["--resume"]) == 2
     assert "60-step run" in capsys.readouterr().err
+
+    # Resuming on another data source would mix two runs: refused, naming what differs.
+    assert main(args + ["--seed", "1", "--resume"]) == 2
+    assert "another data source (seed: 0 != 1)" in capsys.readouterr().err
+
+    # No intact checkpoint left: a clear error, not a safetensors traceback.
+    for step in (20, 40, 60):
+        _cut_in_half(run / "checkpoints" / f"step_{step:08d}")
+    assert main(args + ["--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume: none of the 3 checkpoints" in err and "SHA-256" in err
+
+
+def _cut_in_half(ckpt):
+    arrays = ckpt / "state.safetensors"
+    arrays.write_bytes(arrays.read_bytes()[: arrays.stat().st_size // 2])
+
+
+def test_a_changed_data_source_is_named():
+    from feelwm_jax.cli import _source_change
+
+    ds = {"kind": "dataset", "path": "/a/ds", "frames": 100, "episodes": 4, "encoder": "patch_conv"}
+    assert _source_change(ds, {**ds, "path": "/b/ds"}) == ""  # the same data, moved
+    assert _source_change(ds, {**ds, "frames": 120, "encoder": "dinov2"}) == \
+        "encoder: 'patch_conv' != 'dinov2'; frames: 100 != 120"
+    assert _source_change(None, ds) == ""  # checkpoints from before the source was recorded
 
 
 def test_config_command_counts_paper_parameters(capsys):

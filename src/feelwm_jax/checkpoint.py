@@ -2,15 +2,19 @@
 
 A checkpoint is a folder ``<dir>/step_00000100/`` holding ``state.safetensors`` and ``meta.json``.
 It is written under a temporary name and renamed when complete, so a crash never leaves a partial
-checkpoint that counts. No pickle anywhere.
+checkpoint that counts; meta.json holds the SHA-256 of the arrays file, so a file damaged later (cut
+short, overwritten) is found on load instead of surfacing as a raw safetensors traceback. No pickle
+anywhere.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +27,19 @@ from feelwm_jax.config import Config, ModelConfig, config_diff
 
 FORMAT_VERSION = 1
 _PREFIX = "step_"
+_ARRAYS = "state.safetensors"
+
+
+class DamagedCheckpointError(ValueError):
+    """A checkpoint whose arrays file is missing, cut short or does not match its recorded hash."""
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _key_name(entry) -> str:
@@ -80,10 +97,11 @@ def save_checkpoint(directory: str | Path, state, config: Config, extra: dict | 
     directory.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=directory))
     try:
-        save_file(flatten(state._asdict()), str(tmp / "state.safetensors"))
+        save_file(flatten(state._asdict()), str(tmp / _ARRAYS))
         meta = {
             "format_version": FORMAT_VERSION,
             "step": step,
+            "state_sha256": _sha256(tmp / _ARRAYS),
             "config": config.to_dict(),
             "versions": _versions(),
             "extra": extra or {},
@@ -110,8 +128,51 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
 
 
 def latest_checkpoint(directory: str | Path) -> Path | None:
+    """The newest complete checkpoint, intact or not (see ``latest_intact_checkpoint``)."""
     found = list_checkpoints(directory)
     return found[-1] if found else None
+
+
+def verify_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
+    """The checkpoint's arrays, read and checked against the hash in meta.json.
+
+    Raises DamagedCheckpointError naming the file when it is missing, unreadable or altered. Checkpoints
+    written before the hash was recorded are checked by reading them whole."""
+    path = Path(path)
+    meta = read_meta(path)
+    arrays = path / _ARRAYS
+    if not arrays.is_file():
+        raise DamagedCheckpointError(f"checkpoint {path} is damaged: {arrays.name} is missing")
+    want = meta.get("state_sha256")
+    if want is not None and _sha256(arrays) != want:
+        raise DamagedCheckpointError(
+            f"checkpoint {path} is damaged: {arrays.name} ({arrays.stat().st_size} bytes) does not match the "
+            "SHA-256 recorded in meta.json when it was written (cut short or overwritten)")
+    try:
+        return load_file(str(arrays))
+    except Exception as err:  # safetensors raises its own error type for a truncated or garbled file
+        raise DamagedCheckpointError(f"checkpoint {path} is damaged: {arrays.name} cannot be read ({err})") from err
+
+
+def latest_intact_checkpoint(directory: str | Path) -> Path | None:
+    """The newest checkpoint in ``directory`` that passes ``verify_checkpoint``, warning for each newer
+    damaged one it skips; None when there is no checkpoint at all. Raises DamagedCheckpointError when
+    there are checkpoints but none is intact."""
+    found = list_checkpoints(directory)
+    damaged = []
+    for path in reversed(found):
+        try:
+            verify_checkpoint(path)
+        except DamagedCheckpointError as err:
+            damaged.append(str(err))
+            continue
+        for reason in damaged:
+            warnings.warn(f"{reason}; falling back to {path.name}", stacklevel=2)
+        return path
+    if damaged:
+        raise DamagedCheckpointError(f"none of the {len(found)} checkpoints in {directory} is intact:\n  "
+                                     + "\n  ".join(damaged))
+    return None
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
@@ -148,7 +209,7 @@ def load_checkpoint(path: str | Path, config: Config, template_state) -> tuple[A
     meta = read_meta(path)
     stored = Config.from_dict(meta["config"])
     _check_config(path, {**stored.to_dict(), "name": None}, {**config.to_dict(), "name": None}, "config")
-    flat = load_file(str(path / "state.safetensors"))
+    flat = verify_checkpoint(path)
     restored = unflatten(template_state._asdict(), flat, source=str(path))
     return type(template_state)(**restored), meta
 
@@ -162,6 +223,6 @@ def load_params(path: str | Path, model_config: ModelConfig | None = None) -> tu
     if model_config is not None:
         _check_config(path, stored, model_config, "model config", prefix="model.")
     template = jax.eval_shape(lambda: model.init_params(jax.random.key(0), stored))
-    arrays = load_file(str(path / "state.safetensors"))
+    arrays = verify_checkpoint(path)
     flat = {k[len("params/") :]: v for k, v in arrays.items() if k.startswith("params/")}
     return unflatten(template, flat, source=str(path)), stored

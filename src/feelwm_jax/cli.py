@@ -92,6 +92,17 @@ def _make_source(args, cfg):
     raise SystemExit("feelwm train: choose a data source (--synthetic or --dataset DS)")
 
 
+def _source_change(stored: dict | None, current: dict) -> str:
+    """What differs between the data source a run was trained on and the one given now ('' if none).
+    The dataset's path is not compared: a dataset moved to another folder is the same data."""
+    if stored is None:  # checkpoints written before the source was recorded
+        return ""
+    current = json.loads(json.dumps(current))  # as stored in meta.json
+    keys = sorted((set(stored) | set(current)) - {"path"})
+    diff = [f"{k}: {stored.get(k)!r} != {current.get(k)!r}" for k in keys if stored.get(k) != current.get(k)]
+    return "; ".join(diff)
+
+
 def _evaluate(eval_step, params, source, pos_weight, num_batches: int, physical: bool, min_each: int = 20,
               max_batches: int = 200) -> dict:
     """Held-out losses averaged over ``num_batches`` batches and, for models with physical heads, the failure
@@ -160,10 +171,20 @@ def cmd_train(args) -> int:
               "that run or choose another --out", file=sys.stderr)
         return 2
     if existing is not None:
+        try:  # a damaged newest checkpoint (cut short, overwritten) falls back to the newest intact one
+            existing = checkpoint.latest_intact_checkpoint(ckpt_dir)
+        except checkpoint.DamagedCheckpointError as err:
+            print(f"error: cannot resume: {err}", file=sys.stderr)
+            return 2
         meta = checkpoint.read_meta(existing)
         if meta["extra"].get("total_steps") != total_steps:
             print(f"error: {existing} belongs to a {meta['extra'].get('total_steps')}-step run; "
                   f"resume it with --steps {meta['extra'].get('total_steps')}", file=sys.stderr)
+            return 2
+        changed = _source_change(meta["extra"].get("source"), source_desc)
+        if changed:
+            print(f"error: {existing} was trained on another data source ({changed}); resuming on this one "
+                  "would mix two runs: choose another --out", file=sys.stderr)
             return 2
         state, meta = checkpoint.load_checkpoint(existing, cfg, jax.eval_shape(lambda: state))
         print(f"resuming from {existing} at step {int(state.step)}")
