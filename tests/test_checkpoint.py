@@ -115,11 +115,12 @@ def test_a_run_folder_trained_with_another_configuration_is_refused(tiny_train, 
     from feelwm_jax.eval import pipeline
 
     run = tmp_path / "full"
-    pipeline.check_run_config(run, None, "tiny", "full", 8, None)  # nothing there yet
+    want = pipeline.run_config(None, "tiny", "full", 8, None)
+    pipeline.check_run_config(run, want)  # nothing there yet
     checkpoint.save_checkpoint(run / "checkpoints", tiny_train.fresh_state(), tiny_train.cfg)
-    pipeline.check_run_config(run, None, "tiny", "full", 8, None)  # what feelwm train would build: reusable
+    pipeline.check_run_config(run, want)  # what feelwm train would build: reusable
     with pytest.raises(RuntimeError, match="batch_size: 8 != 16"):
-        pipeline.check_run_config(run, None, "tiny", "full", 16, None)
+        pipeline.check_run_config(run, pipeline.run_config(None, "tiny", "full", 16, None))
 
 
 def test_a_damaged_checkpoint_is_found_and_skipped(tiny_train, tmp_path):

@@ -66,7 +66,7 @@ def _cut_in_half(ckpt):
 
 
 def test_a_changed_data_source_is_named():
-    from feelwm_jax.cli import _source_change
+    from feelwm_jax.train import source_change as _source_change
 
     ds = {"kind": "dataset", "path": "/a/ds", "frames": 100, "episodes": 4, "encoder": "patch_conv"}
     assert _source_change(ds, {**ds, "path": "/b/ds"}) == ""  # the same data, moved
@@ -103,7 +103,7 @@ def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
 
     import numpy as np
 
-    from feelwm_jax.cli import _evaluate
+    from feelwm_jax.train import evaluate_held_out
 
     class RareFailures:  # batch i: 8 x 4 steps, unsafe steps only from batch 6 on (scored higher)
         def batch(self, i, stream):
@@ -116,11 +116,11 @@ def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
     def eval_step(params, batch, pos_weight):
         return {"loss": float(batch.index)}, SimpleNamespace(risk_logit=2.0 * batch.labels - 1.0)
 
-    out = _evaluate(eval_step, None, RareFailures(), 1.0, 2, physical=True)
+    out = evaluate_held_out(eval_step, None, RareFailures(), 1.0, 2, physical=True)
     assert out["loss"] == 0.5  # the mean over the first two batches only
     assert out["failure_auc"] == 1.0
     assert out["failure_auc_counts"] == {"unsafe": 32, "safe": 224, "batches": 8}  # 16 unsafe per batch from 6 on
-    none = _evaluate(eval_step, None, RareFailures(), 1.0, 2, physical=True, max_batches=4)
+    none = evaluate_held_out(eval_step, None, RareFailures(), 1.0, 2, physical=True, max_batches=4)
     assert none["failure_auc"] is None and none["failure_auc_counts"] == {"unsafe": 0, "safe": 128, "batches": 4}
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -295,3 +296,61 @@ def get_preset(name: str) -> Config:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]()
+
+
+# ----------------------------------------------------------------------------------------------
+# A run's config from a preset and overrides (what `feelwm train` builds, and the experiment pipeline)
+
+
+class ConfigError(ValueError):
+    """An override that names no field or gives a value of the wrong kind."""
+
+
+def override(cfg, item: str, label: str = "override"):
+    """``cfg`` (a config dataclass) with one field set from ``FIELD=VALUE`` (bool: true/false; int, float,
+    str; tuples: a JSON list). ``label`` names where the item came from in the error."""
+    name, sep, text = item.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    current = getattr(cfg, name, None)
+    if not sep or name not in fields:
+        raise ConfigError(f"{label} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+    try:
+        if isinstance(current, tuple):
+            try:
+                value = tupleize(json.loads(text))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{name} is a tuple: give a JSON list, e.g. {list(current) or [[0.1, 0.5]]}") from e
+            if not isinstance(value, tuple):
+                raise ValueError(f"{name} is a tuple: give a JSON list, got {text!r}")
+        elif isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"{text!r} is not true or false")
+            value = text.lower() in ("true", "1")
+        else:
+            value = type(current)(text)
+        return dataclasses.replace(cfg, **{name: value})
+    except ValueError as e:
+        raise ConfigError(f"{label} {item!r}: {e}") from e
+
+
+def build_config(preset: str, variant: str = "full", *, batch_size: int | None = None, seed: int | None = None,
+                 model_overrides: Iterable[str] = (), train_overrides: Iterable[str] = (),
+                 data_shape: Mapping[str, int] | None = None, model_label: str = "model",
+                 train_label: str = "train") -> Config:
+    """A run's Config: the preset, the variant's flags, batch size and seed, ``FIELD=VALUE`` overrides of
+    ModelConfig and TrainConfig, and the data's proprio shape (``data_shape``: proprio_channels,
+    proprio_window, num_targets; a dataset's is ``data.dataset.model_shape(manifest)``)."""
+    cfg = get_preset(preset)
+    model = cfg.model.with_variant(variant)
+    train = cfg.train
+    if batch_size is not None:
+        train = dataclasses.replace(train, batch_size=batch_size)
+    if seed is not None:
+        train = dataclasses.replace(train, seed=seed)
+    for item in model_overrides:
+        model = override(model, item, model_label)
+    for item in train_overrides:
+        train = override(train, item, train_label)
+    if data_shape is not None:  # the robot's sensors set the proprio window; the encoder's tokens are checked
+        model = dataclasses.replace(model, **dict(data_shape))  # by the dataset source
+    return dataclasses.replace(cfg, model=model, train=train)

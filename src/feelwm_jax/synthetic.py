@@ -58,6 +58,9 @@ class SyntheticSource:
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(self.seed), 1 + stream), step)
         return self._generate(jax.random.split(key, self.batch_size))
 
+    def describe(self) -> dict:
+        return {"kind": "synthetic", "seed": self.seed}
+
     def iterate(self, start_step: int = 0) -> Iterator[Batch]:
         step = start_step
         while True:

@@ -1,4 +1,5 @@
-"""Training: scheduled sampling, AdamW, a jitted donating train step, an eval step and the loop.
+"""Training: scheduled sampling, AdamW, a jitted donating train step, an eval step, the loop and a whole
+run (``run_training``: resume, held-out evaluation before and after, summary.json).
 
 The train step is a pure function of (state, batch, pos_weight); its randomness (the per-sample
 teacher-forcing decisions and dropout) is ``fold_in(key(seed), step)``, so a run resumed from a
@@ -7,7 +8,7 @@ checkpoint continues bit-for-bit given the same data order.
 
 from __future__ import annotations
 
-import math
+import json
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -19,10 +20,11 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
-from feelwm_jax import model, parallel
+from feelwm_jax import checkpoint, model, parallel
 from feelwm_jax.batch import Batch, check_batch
 from feelwm_jax.config import Config, TrainConfig
-from feelwm_jax.losses import total_loss
+from feelwm_jax.losses import pos_weight_from_frequency, total_loss
+from feelwm_jax.metrics import roc_auc
 
 
 class TrainState(NamedTuple):
@@ -33,6 +35,10 @@ class TrainState(NamedTuple):
 
 class NonFiniteLossError(RuntimeError):
     """Raised by ``train_loop`` when a step produced a NaN/inf loss or gradient."""
+
+
+class RunRefused(ValueError):
+    """``run_training`` will not write into this run folder (it holds another run, or nothing intact)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,8 +222,6 @@ def train_loop(
     loss raises NonFiniteLossError and leaves the last good checkpoint in place.
     Returns the final state and the per-step metrics history (host floats).
     """
-    from feelwm_jax.checkpoint import save_checkpoint
-
     if checkpoint_dir is not None and config is None:
         raise ValueError("checkpointing needs the run's config")
     history: list[dict] = []
@@ -228,7 +232,7 @@ def train_loop(
     pw = jnp.asarray(pos_weight, jnp.float32)
 
     def save(s: TrainState) -> Path:
-        return save_checkpoint(checkpoint_dir, s, config, extra=checkpoint_extra)
+        return checkpoint.save_checkpoint(checkpoint_dir, s, config, extra=checkpoint_extra)
 
     for step_i in range(start, num_steps):
         try:
@@ -272,5 +276,139 @@ def summarize(history: list[dict], last: int = 10) -> dict[str, float]:
     return {k: float(np.mean([h[k] for h in tail])) for k in tail[0] if k != "step"}
 
 
-def steps_for_epochs(cfg: TrainConfig, samples_per_epoch: int) -> int:
-    return max(1, math.ceil(samples_per_epoch / cfg.batch_size) * cfg.epochs)
+# ----------------------------------------------------------------------------------------------
+# A whole run
+
+
+def evaluate_held_out(eval_step: Callable, params, source, pos_weight, num_batches: int, physical: bool,
+                      min_each: int = 20, max_batches: int = 200) -> dict:
+    """Held-out losses averaged over ``num_batches`` batches and, for models with physical heads, the failure
+    AUC. Failures are rare, so a few batches often hold no unsafe step and the AUC would be undefined: the
+    AUC keeps drawing held-out batches until it has ``min_each`` unsafe and safe valid steps (or
+    ``max_batches`` batches). ``failure_auc`` is None when the held-out data has only one class then;
+    ``failure_auc_counts`` says what it was computed on."""
+    sums: dict[str, float] = {}
+    labels, scores = [], []
+    positives = negatives = 0
+    i = 0
+    while i < num_batches or (physical and min(positives, negatives) < min_each and i < max_batches):
+        batch = source.batch(i, stream=1)
+        metrics, outputs = eval_step(params, batch, pos_weight)
+        if i < num_batches:
+            for k, v in jax.device_get(metrics).items():
+                sums[k] = sums.get(k, 0.0) + float(v) / num_batches
+        if physical:
+            mask = np.asarray(batch.valid) > 0
+            labels.append(np.asarray(batch.labels)[mask])
+            scores.append(np.asarray(outputs.risk_logit)[mask])
+            positives += int(np.sum(labels[-1] > 0.5))
+            negatives += int(np.sum(labels[-1] <= 0.5))
+        i += 1
+    if physical:
+        both = positives > 0 and negatives > 0
+        sums["failure_auc"] = float(roc_auc(np.concatenate(labels), np.concatenate(scores))) if both else None
+        sums["failure_auc_counts"] = {"unsafe": positives, "safe": negatives, "batches": i}
+    return sums
+
+
+def source_change(stored: dict | None, current: dict) -> str:
+    """What differs between the data source a run was trained on and the one given now ('' if none).
+    The dataset's path is not compared: a dataset moved to another folder is the same data."""
+    if stored is None:  # checkpoints written before the source was recorded
+        return ""
+    current = json.loads(json.dumps(current))  # as stored in meta.json
+    keys = sorted((set(stored) | set(current)) - {"path"})
+    diff = [f"{k}: {stored.get(k)!r} != {current.get(k)!r}" for k in keys if stored.get(k) != current.get(k)]
+    return "; ".join(diff)
+
+
+def _resume_point(ckpt_dir: Path, resume: bool, steps: int, source_desc: dict) -> Path | None:
+    """The checkpoint a run continues from (None: a fresh run); RunRefused when the folder holds a run this one
+    must not overwrite or continue."""
+    existing = checkpoint.latest_checkpoint(ckpt_dir)
+    if existing is None:
+        return None
+    if not resume:
+        raise RunRefused(f"{ckpt_dir} already holds checkpoints ({existing.name}); pass --resume to continue "
+                         "that run or choose another --out")
+    try:  # a damaged newest checkpoint (cut short, overwritten) falls back to the newest intact one
+        existing = checkpoint.latest_intact_checkpoint(ckpt_dir)
+    except checkpoint.DamagedCheckpointError as err:
+        raise RunRefused(f"cannot resume: {err}") from err
+    extra = checkpoint.read_meta(existing)["extra"]
+    if extra.get("total_steps") != steps:
+        raise RunRefused(f"{existing} belongs to a {extra.get('total_steps')}-step run; "
+                         f"resume it with --steps {extra.get('total_steps')}")
+    changed = source_change(extra.get("source"), source_desc)
+    if changed:
+        raise RunRefused(f"{existing} was trained on another data source ({changed}); resuming on this one "
+                         "would mix two runs: choose another --out")
+    return existing
+
+
+def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bool = False,
+                 mesh: Mesh | None = None, log_every: int = 50, checkpoint_every: int = 500,
+                 eval_batches: int = 4, log: Callable[[str], None] = print) -> dict:
+    """Train ``cfg`` on ``source`` (``data.sources.open_source``) for ``steps`` optimizer steps into the run
+    folder ``out`` (checkpoints/, summary.json) and return the summary.
+
+    With ``resume`` an interrupted run continues from its newest intact checkpoint, bit for bit; a folder
+    holding another run (other step count, other data source, or checkpoints without ``resume``) raises
+    RunRefused. Held-out losses and the failure AUC are measured before and after. ``mesh``: data-parallel
+    over its ``data`` axis (``parallel.mesh_for``). A non-finite loss raises NonFiniteLossError, keeping the
+    last good checkpoint.
+    """
+    if steps < 1:
+        raise RunRefused("--steps must be >= 1")
+    if mesh is not None:
+        try:
+            parallel.check_divisible(cfg.train.batch_size, mesh, "--batch-size")
+        except ValueError as err:
+            raise RunRefused(str(err)) from err
+    out = Path(out)
+    ckpt_dir = out / "checkpoints"
+    source_desc = source.describe()
+    optimizer = make_optimizer(cfg.train, steps)
+    state = init_train_state(jax.random.key(cfg.train.seed), cfg, optimizer)
+    existing = _resume_point(ckpt_dir, resume, steps, source_desc)
+    if existing is not None:
+        state, _ = checkpoint.load_checkpoint(existing, cfg, jax.eval_shape(lambda: state))
+        log(f"resuming from {existing} at step {int(state.step)}")
+    if mesh is not None:  # parameters and optimizer state live on every device
+        state = parallel.replicate(state, mesh)
+    pos_weight = pos_weight_from_frequency(source.positive_fraction)
+    train_step = make_train_step(cfg, optimizer, steps, mesh)
+    eval_step = make_eval_step(cfg, mesh)
+    physical = cfg.model.physical_heads
+    devices = parallel.describe(mesh)
+    where = "" if mesh is None else f", data-parallel over {devices['devices']} {devices['platform']} devices"
+    log(f"feelwm train: preset {cfg.name}, variant {cfg.model.variant}, {steps} steps, "
+        f"batch {cfg.train.batch_size}, positive fraction {source.positive_fraction:.3f} "
+        f"(pos_weight {pos_weight:.2f}), out {out}{where}")
+    initial = evaluate_held_out(eval_step, state.params, source, pos_weight, eval_batches, physical)
+    t0 = time.perf_counter()
+    state, history = train_loop(
+        state, train_step, source.iterate(int(state.step)), num_steps=steps, pos_weight=pos_weight,
+        log_every=log_every, checkpoint_dir=ckpt_dir, checkpoint_every=checkpoint_every, config=cfg,
+        checkpoint_extra={"total_steps": steps, "source": source_desc}, log=log,
+    )
+    elapsed = time.perf_counter() - t0
+    final = evaluate_held_out(eval_step, state.params, source, pos_weight, eval_batches, physical)
+    summary = {
+        "preset": cfg.name,
+        "variant": cfg.model.variant,
+        "steps": int(state.step),
+        "batch_size": cfg.train.batch_size,
+        "initial_loss": initial["loss"],
+        "final_loss": final["loss"],
+        **{k: v for k, v in final.items() if k.startswith("loss_") or k.startswith("failure_auc")},
+        "initial_terms": {k: v for k, v in initial.items() if k.startswith("loss_")},
+        "eval": "autoregressive rollout on held-out batches, no dropout",
+        "train_loss_last": summarize(history).get("loss"),
+        "steps_per_s_incl_compile": (len(history) / elapsed) if history else None,
+        "devices": devices,
+        "checkpoint": str(checkpoint.latest_checkpoint(ckpt_dir)),
+    }
+    if parallel.is_writer():  # one writer in a multi-process run
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -319,3 +319,9 @@ def open_arrays(ds, manifest: dict | None = None) -> dict:
             raise DatasetError(f"{ds}/{name}.npy has shape {list(arr.shape)}, the manifest says {want}")
         out[name] = arr
     return out
+
+
+def model_shape(manifest: dict) -> dict[str, int]:
+    """The ModelConfig fields a dataset fixes: its proprio channels and window, its target count."""
+    return {"proprio_channels": len(manifest["proprio_channels"]), "proprio_window": manifest["proprio_window"],
+            "num_targets": len(manifest["target_names"])}

@@ -23,7 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax import checkpoint, train
 from feelwm_jax import plan as plan_mod
+from feelwm_jax.config import Config, build_config, config_diff
+from feelwm_jax.data.dataset import load_manifest, model_shape
+from feelwm_jax.data.sources import open_source
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
 from feelwm_jax.eval.goals import GOAL_SPACING_M
@@ -36,62 +40,50 @@ CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to go
 
 def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
                    variants=VARIANT_ORDER, log=say, model_overrides: tuple[str, ...] = ()) -> dict[str, Path]:
-    """Train each variant on ``dataset`` into ``runs_dir/<variant>`` (``feelwm train``; ``model_overrides`` are
-    its ``--model FIELD=VALUE`` items), reusing a run that already finished with the same step count and
-    resuming one that was interrupted."""
-    from feelwm_jax import checkpoint
-    from feelwm_jax.cli import main as feelwm
-
+    """Train each variant on ``dataset`` into ``runs_dir/<variant>`` (``train.run_training``, as ``feelwm
+    train`` does; ``model_overrides`` are ModelConfig ``FIELD=VALUE`` items), reusing a run that already
+    finished with the same step count and resuming one that was interrupted."""
     runs_dir = Path(runs_dir)
     out = {}
     for v in variants:
         run = runs_dir / v
-        check_run_config(run, dataset, preset, v, batch_size, seed, model_overrides)
+        cfg = run_config(dataset, preset, v, batch_size, seed, model_overrides)
+        check_run_config(run, cfg)
         summary = run / "summary.json"
         if summary.exists() and json.loads(summary.read_text()).get("steps") == steps:
             log(f"[train] reusing {run} ({steps} steps)")
             out[v] = run
             continue
-        args = ["train", "--dataset", str(dataset), "--preset", preset, "--variant", v, "--steps", str(steps),
-                "--out", str(run), "--seed", str(seed), "--log-every", str(max(1, steps // 10)),
-                "--checkpoint-every", str(max(1, steps // 4)), "--eval-batches", "2"]
-        if batch_size:
-            args += ["--batch-size", str(batch_size)]
-        if model_overrides:
-            args += ["--model", *model_overrides]
-        if checkpoint.latest_checkpoint(run / "checkpoints") is not None:
-            args.append("--resume")
         t0 = time.perf_counter()
         log(f"[train] {v}: {steps} steps at preset {preset} -> {run}")
-        rc = feelwm(args)
-        if rc != 0:
-            raise RuntimeError(f"training the {v} variant failed (exit code {rc}); see the output above")
+        train.run_training(cfg, open_source(cfg, dataset), run, steps=steps,
+                           resume=checkpoint.latest_checkpoint(run / "checkpoints") is not None,
+                           log_every=max(1, steps // 10), checkpoint_every=max(1, steps // 4), eval_batches=2,
+                           log=log)
         log(f"[train] {v} done in {time.perf_counter() - t0:.0f} s")
         out[v] = run
     return out
 
 
-def check_run_config(run, dataset, preset: str, variant: str, batch_size: int | None, seed: int | None,
-                     model_overrides: tuple[str, ...] = ()) -> None:
-    """Refuse a run folder whose checkpoints hold another configuration than ``feelwm train`` would build now
-    (a changed default or preset), instead of silently reusing or resuming a different model."""
-    import argparse
+def run_config(dataset, preset: str, variant: str, batch_size: int | None, seed: int | None,
+               model_overrides: tuple[str, ...] = ()) -> Config:
+    """The Config ``feelwm train --dataset D --preset P --variant V ...`` builds."""
+    shape = None if dataset is None else model_shape(load_manifest(dataset))
+    return build_config(preset, variant, batch_size=batch_size, seed=seed, model_overrides=model_overrides,
+                        data_shape=shape)
 
-    from feelwm_jax import checkpoint
-    from feelwm_jax.cli import build_config
-    from feelwm_jax.config import config_diff
 
+def check_run_config(run, want: Config) -> None:
+    """Refuse a run folder whose checkpoints hold another configuration than ``want`` (a changed default or
+    preset), instead of silently reusing or resuming a different model."""
     latest = checkpoint.latest_checkpoint(Path(run) / "checkpoints")
     if latest is None:
         return
-    want = build_config(argparse.Namespace(preset=preset, variant=variant, batch_size=batch_size, seed=seed,
-                                           model=list(model_overrides),
-                                           dataset=None if dataset is None else str(dataset)))
     diff = [line for line in config_diff(checkpoint.load_config(latest).to_dict(), want.to_dict())
             if not line.startswith("name:")]
     if diff:
-        raise RuntimeError(f"{run} was trained with another configuration than preset {preset} gives now; move it "
-                           "away or choose another runs folder:\n  " + "\n  ".join(diff))
+        raise RuntimeError(f"{run} was trained with another configuration than preset {want.name} gives now; "
+                           "move it away or choose another runs folder:\n  " + "\n  ".join(diff))
 
 
 def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
