@@ -5,8 +5,10 @@ import json
 import numpy as np
 import pytest
 
+from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim import routes as R
 from feelwm_jax.sim import terrain as T
+from feelwm_jax.sim.spec import SpecError
 
 
 @pytest.fixture(scope="module")
@@ -78,24 +80,24 @@ def test_height_lookup_matches_the_grid(offroad):
 
 
 def test_unknown_names_list_the_valid_ones():
-    with pytest.raises(T.SpecError, match="valid: .*forest.*hill.*park"):
+    with pytest.raises(SpecError, match="valid: .*forest.*hill.*park"):
         R.load_route("moon")
-    with pytest.raises(T.SpecError, match="valid: offroad"):
+    with pytest.raises(SpecError, match="valid: offroad"):
         T.load_world_spec("moon")
 
 
 def test_malformed_route_names_file_and_field(tmp_path):
-    good = json.loads((T.envs_dir() / "routes" / "forest.json").read_text())
+    good = json.loads((envs_dir() / "routes" / "forest.json").read_text())
     bad = dict(good, goals=[[1.0, 2.0], [3.0]])
     path = tmp_path / "bad_route.json"
     path.write_text(json.dumps(bad))
-    with pytest.raises(T.SpecError, match=r"bad_route\.json.*'goals'"):
+    with pytest.raises(SpecError, match=r"bad_route\.json.*'goals'"):
         R.load_route(str(path))
     path.write_text(json.dumps(dict(good, time_limit_s="soon")))
-    with pytest.raises(T.SpecError, match=r"bad_route\.json.*time_limit_s"):
+    with pytest.raises(SpecError, match=r"bad_route\.json.*time_limit_s"):
         R.load_route(str(path))
     path.write_text("{not json")
-    with pytest.raises(T.SpecError, match="not valid JSON"):
+    with pytest.raises(SpecError, match="not valid JSON"):
         R.load_route(str(path))
 
 
@@ -105,15 +107,15 @@ def test_malformed_world_spec_names_file_and_field(tmp_path):
     spec["hazards"][5]["radius"] = "big"
     path = tmp_path / "bad_world.json"
     path.write_text(json.dumps(spec))
-    with pytest.raises(T.SpecError, match=r"bad_world\.json.*hazards\[5\]\.radius"):
+    with pytest.raises(SpecError, match=r"bad_world\.json.*hazards\[5\]\.radius"):
         T.load_world_spec(str(path))
     del spec["hazards"][5]["radius"]
     path.write_text(json.dumps(spec))
-    with pytest.raises(T.SpecError, match=r"hazards\[5\].*missing field 'radius'"):
+    with pytest.raises(SpecError, match=r"hazards\[5\].*missing field 'radius'"):
         T.load_world_spec(str(path))
     spec["hazards"][5] = {"type": "volcano"}
     path.write_text(json.dumps(spec))
-    with pytest.raises(T.SpecError, match="volcano.*valid: noise"):
+    with pytest.raises(SpecError, match="volcano.*valid: noise"):
         T.load_world_spec(str(path))
 
 

@@ -302,7 +302,7 @@ def _progress_printer(stream=None):
 
 def cmd_collect(args) -> int:
     from feelwm_jax.sim.routes import list_routes
-    from feelwm_jax.sim.terrain import SpecError
+    from feelwm_jax.sim.spec import SpecError
     from feelwm_jax.sim.world import ROBOTS
 
     valid = ["all", *list_routes()]

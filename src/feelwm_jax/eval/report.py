@@ -21,7 +21,8 @@ import numpy as np
 
 from feelwm_jax.sim.drive import write_video
 from feelwm_jax.sim.env import FAILURES
-from feelwm_jax.sim.terrain import SpecError, Terrain, bilinear, save_map_png
+from feelwm_jax.sim.spec import SpecError
+from feelwm_jax.sim.terrain import Terrain, bilinear, save_map_png
 
 ACC_HZ = 100.0  # acc_z sample rate
 # Readable on the dark roughness map and on white plots alike.

@@ -9,7 +9,7 @@ import sys
 def cmd_sim(args) -> int:
     from feelwm_jax.sim.drive import run_sim_command
     from feelwm_jax.sim.routes import list_routes
-    from feelwm_jax.sim.terrain import SpecError
+    from feelwm_jax.sim.spec import SpecError
 
     valid = ["all", *list_routes()]
     if args.world not in valid:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from feelwm_jax.sim.terrain import SpecError, list_specs, read_spec
+from feelwm_jax.sim.spec import SpecError, list_specs, read_spec
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ minimum y, which is MuJoCo's hfield layout.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +19,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim import scenery as scenery_mod
+from feelwm_jax.sim.routes import all_route_lines, routes_in_world
+from feelwm_jax.sim.spec import SpecError, read_spec
 
 # What each hazard type needs, checked at load time so that a malformed spec names its field.
 _HAZARD_FIELDS: dict[str, tuple[str, ...]] = {
@@ -35,10 +35,6 @@ _HAZARD_FIELDS: dict[str, tuple[str, ...]] = {
     "rock": ("pos", "radius"),
     "log": ("start", "end", "radius"),
 }
-
-
-class SpecError(ValueError):
-    """A world or route spec with a missing or malformed field; the message names file and field."""
 
 
 @dataclass(frozen=True)
@@ -103,29 +99,6 @@ def bilinear(grid, origin, resolution, x, y, xp=np):
 
 
 # ----------------------------------------------------------------------------------------------- spec
-
-
-def list_specs(kind: str) -> list[str]:
-    """Names of the specs in ``envs/<kind>/`` (kind: "worlds" or "routes")."""
-    return sorted(p.stem for p in (envs_dir() / kind).glob("*.json"))
-
-
-def read_spec(kind: str, name_or_path: str, what: str) -> tuple[dict, Path]:
-    """The JSON of a spec given by name (``envs/<kind>/NAME.json``) or path; a clear error for an unknown
-    name (listing the valid ones) or a file that is not JSON."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = envs_dir() / kind / f"{name_or_path}.json"
-        if not path.exists():
-            raise SpecError(f"unknown {what} {name_or_path!r}; valid: {', '.join(list_specs(kind))}")
-    try:
-        return json.loads(path.read_text()), path
-    except json.JSONDecodeError as e:
-        raise SpecError(f"{path}: not valid JSON ({e})") from e
-
-
-def list_worlds() -> list[str]:
-    return list_specs("worlds")
 
 
 def load_world_spec(name_or_path: str) -> tuple[dict, Path]:
@@ -348,8 +321,6 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
 
 
 def _route_lines(world: str, reference_only: bool = False) -> list[np.ndarray]:
-    from feelwm_jax.sim.routes import all_route_lines, routes_in_world
-
     if reference_only:
         return [np.asarray(r.reference) for r in routes_in_world(world)]
     return all_route_lines(world)

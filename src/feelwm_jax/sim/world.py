@@ -13,6 +13,7 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
+from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim import routes as routes_mod
 from feelwm_jax.sim import scenery as scenery_mod
 from feelwm_jax.sim import terrain as terrain_mod
@@ -131,7 +132,7 @@ def build_world(world: str = "offroad", seed: int = 0, robot: str = "husky") -> 
 
 def compile_world(terrain: terrain_mod.Terrain, routes: dict, robot: str = "husky", seed: int = 0) -> World:
     """Compile a generated terrain (heights, texture, obstacles, scenery, sky) with a robot."""
-    robot_xml = (terrain_mod.envs_dir() / "robots" / f"{robot}.xml").read_bytes()
+    robot_xml = (envs_dir() / "robots" / f"{robot}.xml").read_bytes()
     xml = world_xml(terrain, robot)
     model = mujoco.MjModel.from_xml_string(xml, assets={"robot.xml": robot_xml})
     zmin, zmax = float(terrain.heights.min()), float(terrain.heights.max())
