@@ -33,7 +33,7 @@ def write_drive_log(path: Path, seconds: float, width: int, height: int, seed: i
     rng = np.random.default_rng(seed)
     texture = cv2.resize(rng.integers(0, 255, (height // 8, width // 4, 3), dtype=np.uint8), (width * 2, height),
                          interpolation=cv2.INTER_LINEAR)
-    V = lambda x, y, z: T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))  # noqa: E731
+    V = lambda x, y, z: T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))
 
     def header(t):
         sec = int(t)
@@ -80,7 +80,7 @@ def write_drive_log(path: Path, seconds: float, width: int, height: int, seed: i
 def main(argv=None) -> int:
     from feelwm_jax.benchmarking import machine, progress
     from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
-    from feelwm_jax.data.mcap_io import WHEEL_JOINTS
+    from feelwm_jax.schema import WHEEL_JOINTS
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0, help="length of the generated log")

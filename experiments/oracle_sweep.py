@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from feelwm_jax.eval.closed_loop import LoopConfig, Method
     from feelwm_jax.eval.episodes import run_route
     from feelwm_jax.eval.goals import load_or_record_goals
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
+    from feelwm_jax.schema import PROPRIO_CHANNELS
     from feelwm_jax.sim.routes import load_route, section
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

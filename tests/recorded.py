@@ -5,7 +5,7 @@ import numpy as np
 
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.data.mcap_io import EpisodeRecord, write_episode
-from feelwm_jax.sim.env import PROPRIO_CHANNELS
+from feelwm_jax.schema import PROPRIO_CHANNELS
 
 CH = {n: i for i, n in enumerate(PROPRIO_CHANNELS)}
 

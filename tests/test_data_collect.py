@@ -13,6 +13,7 @@ from feelwm_jax.cli import main
 from feelwm_jax.data import collect as collect_mod
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import read_episode
+from feelwm_jax.schema import FAILURES
 
 ARGS = ["collect", "--robot", "husky", "--world", "park", "--worlds", "2", "--seconds", "1"]
 
@@ -53,7 +54,7 @@ def test_collect_writes_finished_episodes_with_progress_and_summary(collected):
     assert "[collect]" in stderr and "2/2 episodes" in stderr and "wall" in stderr and "failures" in stderr
     assert "2 episodes in" in stdout and "failures: rollover" in stdout and "positive rate:" in stdout
     summary = json.loads((out / "collect_summary.json").read_text())
-    assert summary["episodes"] == 2 and set(summary["failures"]) == set(collect_mod.FAILURE_KINDS)
+    assert summary["episodes"] == 2 and set(summary["failures"]) == set(FAILURES)
     assert 0.0 <= summary["positive_fraction_1s"] <= 1.0
     for name in names:
         rec = read_episode(out / name)
@@ -63,7 +64,7 @@ def test_collect_writes_finished_episodes_with_progress_and_summary(collected):
         assert rec.meta["round"] == "0" and rec.meta["seed"] == "0" and int(rec.meta["episode_id"]) == int(name[8:13])
         assert json.loads(rec.meta["env_config"])["episode_seconds"] == 1.0
         assert set(json.loads(rec.meta["versions"])) >= {"feelwm_jax", "mujoco", "jax"}
-        assert rec.end_reason in (*collect_mod.FAILURE_KINDS, "timeout", "arrived", "left_map")
+        assert rec.end_reason in (*FAILURES, "timeout", "arrived", "left_map")
         # An episode ends where done is set: at the time limit, or earlier through a failure / the goal.
         assert a * 0.1 <= 1.1 + 1e-6 and (rec.end_reason != "timeout" or a * 0.1 >= 1.0 - 1e-6)
         assert rec.rgb.std() > 5 and 0 <= rec.depth.min() and rec.depth.max() <= 30.0 + 1e-3

@@ -14,6 +14,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord, read_episode, read_metadata, write_episode
+from feelwm_jax.schema import WHEEL_JOINTS
 
 S, F = 300, 30  # 3 s at 100 Hz; 10 Hz camera and control
 
@@ -77,7 +78,7 @@ def test_official_reader_sees_standard_topics_counts_and_rates(good):
         assert np.all(np.diff(times[topic]) == 10**9 // hz), topic
     imu, odom, joints = decoded["/imu"], decoded["/odom"], decoded["/joint_states"]
     assert odom.header.frame_id == "odom" and odom.child_frame_id == "base_link"
-    assert list(joints.name) == list(mcap_io.WHEEL_JOINTS)
+    assert list(joints.name) == list(WHEEL_JOINTS)
     np.testing.assert_allclose([imu.linear_acceleration.x, imu.angular_velocity.z], rec.samples[0, [0, 5]])
     np.testing.assert_allclose(joints.effort, rec.samples[0, 16:20])
     act = decoded["/cmd/pose_change"]
@@ -92,7 +93,7 @@ def test_official_reader_sees_standard_topics_counts_and_rates(good):
 def test_round_trip_is_exact(good):
     rec, path = good
     back = read_episode(path)
-    ns = lambda t: np.round(np.asarray(t) * 1e9).astype(np.int64)  # noqa: E731 - times are stored in ns
+    ns = lambda t: np.round(np.asarray(t) * 1e9).astype(np.int64)
     np.testing.assert_array_equal(ns(back.sample_times), ns(rec.sample_times))
     # Directly stored channels (acc, gyro, body velocity, wheel speeds and torques) come back bit-exact.
     direct = [i for i in range(21) if i not in (9, 10, 11, 20)]
@@ -110,12 +111,6 @@ def test_round_trip_is_exact(good):
     assert back.failures == [("collision", 2.955)] and back.end_reason == "collision"
     assert back.meta["seed"] == "7" and back.meta["route"] == "park" and back.meta["num_samples"] == str(S)
     assert read_metadata(path) == back.meta
-
-
-def test_channel_order_matches_the_sim():
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
-
-    assert mcap_io.PROPRIO_CHANNELS == PROPRIO_CHANNELS
 
 
 def test_msgdefs_are_the_standard_layouts():

@@ -75,7 +75,7 @@ def _toy_groups(n, a=6, seed=0):
 def test_ranking_training_learns_to_pick_the_nearest_candidate():
     cand, goal, dist = _toy_groups(64)
     fit = conv.FitConfig(steps=120, batch=16, lr=3e-3, log_every=1000)
-    sample = lambda i: tuple(a[(np.arange(16) + 16 * i) % 64] for a in (cand, goal, dist))  # noqa: E731
+    sample = lambda i: tuple(a[(np.arange(16) + 16 * i) % 64] for a in (cand, goal, dist))
     params, losses = conv.fit(sample, SMALL, fit, log=lambda m: None)
     assert np.mean(losses[-20:]) < 0.8 * np.mean(losses[:20])
     test = _toy_groups(200, seed=1)
@@ -93,7 +93,7 @@ def test_ranking_training_learns_to_pick_the_nearest_candidate():
 
 def test_fit_stops_on_a_non_finite_loss():
     cand, goal, dist = _toy_groups(4)
-    bad = lambda i: (cand, goal, np.full_like(dist, np.nan))  # noqa: E731
+    bad = lambda i: (cand, goal, np.full_like(dist, np.nan))
     with pytest.raises(FloatingPointError, match="diverged at step 1"):
         conv.fit(bad, SMALL, dataclasses.replace(conv.FitConfig(), steps=3, batch=4), log=lambda m: None)
 

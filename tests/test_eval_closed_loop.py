@@ -14,7 +14,8 @@ from feelwm_jax import encoders, model, plan
 from feelwm_jax.config import get_preset
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 B, STEPS = 5, 6
 WORLDS = (2, 1, 1, 1)  # model, reference follower, straight to goal, true-view oracle
@@ -112,7 +113,7 @@ def _pursuit_action(line, pose, lookahead, speed, cfg):
     s = min(cum[k] + t[k] * seg_len[k] + lookahead, cum[-1])
     j = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
     target = line[j] + (s - cum[j]) / seg_len[j] * seg[j]
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     v, om = ctl.pursue_point(f32(pose[:2]), f32(pose[5]), f32(target), f32(speed), cfg.control)
     return np.asarray(ctl.twist_to_pose_change(v, om, f32(cfg.control_dt)))
 
@@ -125,7 +126,7 @@ def test_reference_controllers_pursue_their_lines(loop_run):
     ref_w, straight_w = WORLDS[0], WORLDS[0] + 1
     # From the pose before each step: the follower pursues the safe reference line at the baseline speed;
     # straight-to-goal heads for the current goal's position at the planner's top speed.
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     for i in range(1, STEPS):
         pose = log["pose"][i - 1, ref_w].astype(np.float64)
         expect = _pursuit_action(route.reference, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from feelwm_jax.eval.metrics import advance_goal, aggregate, episode_metrics, t_interval, wilson_interval
-from feelwm_jax.sim.env import FAILURES
+from feelwm_jax.schema import FAILURES
 
 DT = 0.1
 # A straight 20 m reference along +x, goals at 10 m and 20 m.

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from feelwm_jax import features
+from feelwm_jax.schema import PROPRIO_CHANNELS
 
 RATE = 100.0  # Hz
 R = 0.165  # m, wheel radius
-CH = {name: i for i, name in enumerate(features._PROPRIO_CHANNELS)}
+CH = {name: i for i, name in enumerate(PROPRIO_CHANNELS)}
 WHEELS = ("wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr")
 
 
@@ -24,13 +25,6 @@ def make_samples(num: int = 400, **channels) -> np.ndarray:
 
 def t_of(num: int = 400) -> np.ndarray:
     return np.arange(num) / RATE
-
-
-def test_channel_order_matches_the_simulator():
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
-
-    assert features._PROPRIO_CHANNELS == PROPRIO_CHANNELS
-    assert len(features.TARGET_NAMES) == 4
 
 
 def test_roughness_of_a_sinusoid():

@@ -10,7 +10,8 @@ from feelwm_jax import encoders, plan
 from feelwm_jax.eval import candidate_fidelity as cf
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
 from feelwm_jax.metrics import ranks, roc_auc, spearman
-from feelwm_jax.sim.env import PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import load_route, section
 from feelwm_jax.sim.world import build_world, with_routes
 

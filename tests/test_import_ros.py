@@ -13,8 +13,9 @@ from feelwm_jax.cli import main as feelwm
 from feelwm_jax.data import resample as rs
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
-from feelwm_jax.data.mcap_io import PROPRIO_CHANNELS, read_episode
+from feelwm_jax.data.mcap_io import read_episode
 from feelwm_jax.data.sampler import integrate_pose_changes
+from feelwm_jax.schema import PROPRIO_CHANNELS
 from recorded import true_pose
 
 TOPICS = TopicMap(imu="/imu/data", odom="/odom", image="/cam/compressed", joints="/joint_states",
@@ -43,7 +44,7 @@ def write_log(path, fmt="ros2", seconds=14.0, gap=None, joints=True, effort=True
         return T["std_msgs/msg/Header"](**kw, stamp=T["builtin_interfaces/msg/Time"](
             sec=sec, nanosec=int(round((t0 + t - sec) * 1e9)) % 1_000_000_000), frame_id="base_link")
 
-    V = lambda x, y, z: T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))  # noqa: E731
+    V = lambda x, y, z: T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))
     msgs = []  # (t, topic, msgtype, msg)
     for t in np.arange(0.0, seconds, 0.005):
         a_z = 9.81 + 0.5 * np.sin(2 * np.pi * 7 * t)
@@ -233,7 +234,8 @@ def test_cli_imports_with_a_mapping_file(imported, tmp_path, capsys):
 
 def test_an_episode_of_ours_round_trips_through_the_importer(tmp_path):
     """Our episode MCAPs are ROS 2 logs with standard types: importing one gives back its samples and poses."""
-    from feelwm_jax.data.mcap_io import WHEEL_JOINTS, write_episode
+    from feelwm_jax.data.mcap_io import write_episode
+    from feelwm_jax.schema import WHEEL_JOINTS
     from recorded import make_record
 
     rec = make_record(8.0, seed=0)

@@ -11,8 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from feelwm_jax.schema import FAILURES, PROPRIO_CHANNELS
 from feelwm_jax.sim import control as ctl
-from feelwm_jax.sim.env import FAILURES, PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 DT = 0.01
 T_STEPS = 80  # control steps (8 s)
@@ -223,7 +224,7 @@ def test_camera_sees_the_painted_ditch_where_the_terrain_has_it(batch_env):
     h, w = env.cfg.camera_size
     assert rgb.shape == (len(NAMES), h, w, 3) and rgb.dtype == np.uint8
     assert depth.shape == (len(NAMES), h, w) and np.all(depth >= 0)
-    ground = lambda img: img[h // 2 + 4:, w // 4: 3 * w // 4].astype(float)  # noqa: E731
+    ground = lambda img: img[h // 2 + 4:, w // 4: 3 * w // 4].astype(float)
     mud, grass = ground(rgb[0]).mean(), ground(rgb[1]).mean()
     assert mud < 0.75 * grass, (mud, grass)
     # Depth grows toward the horizon on open ground.

@@ -13,7 +13,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from feelwm_jax.config import ACTION_DIM, ModelConfig
+from feelwm_jax.config import ModelConfig
+from feelwm_jax.schema import ACTION_DIM
 
 
 class Batch(NamedTuple):

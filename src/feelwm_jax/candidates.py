@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from feelwm_jax import nn
-from feelwm_jax.config import ACTION_DIM, ModelConfig
+from feelwm_jax.config import ModelConfig
 from feelwm_jax.model import (
     Context,
     Params,
@@ -34,6 +34,7 @@ from feelwm_jax.model import (
     readout,
     unroll,
 )
+from feelwm_jax.schema import ACTION_DIM
 
 
 def _check(cfg: ModelConfig, context: Context, past_actions: jax.Array, actions: jax.Array) -> None:

@@ -13,9 +13,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-# Action layout shared by the model, the sampler and the planner: body-frame pose change
-# (dx [m], dy [m], dpsi [rad]) over a duration dt [s].
-ACTION_DIM = 4
+from feelwm_jax.schema import ACTION_DIM
+
 ACTION_INPUTS = ("increments", "rates")  # ModelConfig.action_input
 
 # Step durations of the planner's H-step rollout: 8 steps spanning 3.4 s (paper). The planner's default

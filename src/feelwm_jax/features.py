@@ -38,30 +38,23 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-TARGET_NAMES = ("roughness", "angular_instability", "slip", "slope")
+from feelwm_jax.schema import PROPRIO_CHANNELS, TARGET_NAMES
 
-# The channel order of one proprio sample; a copy of feelwm_jax.sim.env.PROPRIO_CHANNELS (a test checks
-# that they agree), kept here so that building targets from real logs does not import MuJoCo and Warp.
-_PROPRIO_CHANNELS = (
-    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
-    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
-    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
-)  # fmt: skip
-_CH = {name: i for i, name in enumerate(_PROPRIO_CHANNELS)}
+_CH = {name: i for i, name in enumerate(PROPRIO_CHANNELS)}
 _WHEELS = [_CH[f"wheel_vel_{w}"] for w in ("fl", "fr", "rl", "rr")]
 
 # The proprio channels each target reads: a log without one of them cannot supervise that target.
 TARGET_INPUTS = {
     "roughness": ("acc_z",),
     "angular_instability": ("gyro_x", "gyro_y"),
-    "slip": tuple(_PROPRIO_CHANNELS[i] for i in _WHEELS) + ("ground_speed",),
+    "slip": tuple(PROPRIO_CHANNELS[i] for i in _WHEELS) + ("ground_speed",),
     "slope": ("ground_speed", "pitch"),
 }
 
 
 def available_targets(missing_channels: Sequence[str]) -> tuple[str, ...]:
     """The targets (``TARGET_NAMES`` order) whose every input channel is present."""
-    unknown = set(missing_channels) - set(_PROPRIO_CHANNELS)
+    unknown = set(missing_channels) - set(PROPRIO_CHANNELS)
     if unknown:
         raise ValueError(f"unknown proprio channels {sorted(unknown)}")
     return tuple(n for n in TARGET_NAMES if not set(TARGET_INPUTS[n]) & set(missing_channels))
@@ -146,9 +139,9 @@ def window_targets(
         (acc_z, gyro_x, gyro_y, pitch, the four wheel rates, ground_speed) is not finite.
     """
     samples = np.asarray(samples)
-    if samples.ndim != 2 or samples.shape[1] != len(_PROPRIO_CHANNELS):
+    if samples.ndim != 2 or samples.shape[1] != len(PROPRIO_CHANNELS):
         raise ValueError(
-            f"samples must have shape [S, {len(_PROPRIO_CHANNELS)}] (PROPRIO_CHANNELS), got {samples.shape}"
+            f"samples must have shape [S, {len(PROPRIO_CHANNELS)}] (PROPRIO_CHANNELS), got {samples.shape}"
         )
     if not wheel_radius > 0 or not eps > 0:
         raise ValueError(f"wheel_radius and eps must be positive, got {wheel_radius}, {eps}")

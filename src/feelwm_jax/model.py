@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 
 from feelwm_jax import nn
-from feelwm_jax.config import ACTION_DIM, ModelConfig
+from feelwm_jax.config import ModelConfig
+from feelwm_jax.schema import ACTION_DIM
 
 Params = dict
 

@@ -291,7 +291,7 @@ def plan(
     rates, else the prior. Deterministic given ``key``; ``jax.vmap`` it over environments."""
     if goal_tokens.ndim != 2:
         raise ValueError(f"goal tokens must be [N, E], got shape {tuple(goal_tokens.shape)}")
-    one = lambda x: jnp.asarray(x)[None]  # noqa: E731
+    one = lambda x: jnp.asarray(x)[None]
     out = plan_batch(jax.vmap(rollout_fn), jax.tree.map(one, model_ctx), goal_tokens[None], key[None], lambda_fail,
                      cfg, None if init_mean is None else init_mean[None])
     return jax.tree.map(lambda x: x[0], out)

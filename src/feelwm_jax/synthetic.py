@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax.batch import Batch
-from feelwm_jax.config import ACTION_DIM, ModelConfig
+from feelwm_jax.config import ModelConfig
+from feelwm_jax.schema import ACTION_DIM
 
 SAMPLE_RATE_HZ = 100.0
 

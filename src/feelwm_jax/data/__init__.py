@@ -7,7 +7,6 @@
 """
 
 from feelwm_jax.data.mcap_io import (
-    PROPRIO_CHANNELS,
     TOPICS,
     EpisodeError,
     EpisodeRecord,
@@ -15,6 +14,7 @@ from feelwm_jax.data.mcap_io import (
     read_metadata,
     write_episode,
 )
+from feelwm_jax.schema import PROPRIO_CHANNELS
 
 __all__ = ["PROPRIO_CHANNELS", "TOPICS", "EpisodeError", "EpisodeRecord", "read_episode", "read_metadata",
            "write_episode"]

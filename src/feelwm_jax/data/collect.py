@@ -28,10 +28,10 @@ import numpy as np
 
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
+from feelwm_jax.schema import FAILURES
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
-FAILURE_KINDS = ("rollover", "collision", "stall", "diverged")  # = sim.env.FAILURES (checked by the tests)
 POSITIVE_WINDOW_S = 1.0  # the failure-label interval the summary reports the positive rate for
 
 
@@ -119,7 +119,7 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
         raise RuntimeError(f"episode split is inconsistent: {a} steps but episode time {t_end:.3f} s")
     failed, ftime = steps["failed"][-1], steps["failure_time"][-1]
     # The env accumulates time in float32; a failure happens at a physics step, so snap it to that sample.
-    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(FAILURE_KINDS)
+    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(FAILURES)
                 if failed[i]]
     if failures:
         end_reason = min(failures, key=lambda kt: kt[1])[0]
@@ -181,7 +181,7 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[di
 
 def summarize(metas: dict[int, dict]) -> dict:
     """Episodes, end reasons, failure counts and the positive-sample rate over episodes' metadata."""
-    fails = dict.fromkeys(FAILURE_KINDS, 0)
+    fails = dict.fromkeys(FAILURES, 0)
     reasons: dict[str, int] = {}
     samples = positives = 0
     seconds = 0.0
@@ -211,10 +211,9 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 def collect(out, episodes: int, seconds: float, world: str = "all", robot: str = "husky", num_worlds: int = 8,
             seed: int = 0, chunk_seconds: float = 2.0, log=None) -> dict:
     """Collect until ``out`` holds ``episodes`` complete episode files; returns the summary dict."""
-    from feelwm_jax.sim.env import FAILURES, EnvConfig
+    from feelwm_jax.sim.env import EnvConfig
     from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch
 
-    assert tuple(FAILURES) == FAILURE_KINDS, (FAILURES, FAILURE_KINDS)
     if log is None:
         log = _progress_printer()
     out = Path(out)

@@ -74,7 +74,7 @@ def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min
                     hazard: tuple[str, float] | None = None) -> EpisodeArrays:
     from feelwm_jax import encoders, features
     from feelwm_jax.data.mcap_io import EpisodeError, read_episode
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
+    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     rec = read_episode(path)
     nf = len(rec.frame_times)
@@ -170,7 +170,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     ``label_interval`` before it), in addition to any recorded failures."""
     from feelwm_jax import encoders, features
     from feelwm_jax.data.mcap_io import EpisodeError
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
+    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     episodes_dir, out = Path(episodes_dir), Path(out)

@@ -38,8 +38,6 @@ import numpy as np
 
 from feelwm_jax.data import resample as rs
 from feelwm_jax.data.mcap_io import (
-    PROPRIO_CHANNELS,
-    WHEEL_JOINTS,
     EpisodeRecord,
     ground_speed,
     quat_from_rpy,
@@ -47,6 +45,7 @@ from feelwm_jax.data.mcap_io import (
     write_episode,
 )
 from feelwm_jax.data.sampler import pose_change
+from feelwm_jax.schema import PROPRIO_CHANNELS, WHEEL_JOINTS
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 TYPES = {"imu": ("sensor_msgs/msg/Imu",), "odom": ("nav_msgs/msg/Odometry",), "image": IMAGE_TYPES,

@@ -43,16 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
-# The sim's channel order, repeated here so that reading a file never imports MuJoCo (tests check they match).
-PROPRIO_CHANNELS = (
-    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
-    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
-    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
-)
+from feelwm_jax.schema import ACTION_LABELS, PROPRIO_CHANNELS, WHEEL_JOINTS
+
 SCHEMA_VERSION = "1"
 META_NAME = "episode"
-WHEEL_JOINTS = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
-ACTION_LABELS = ("dx", "dy", "dpsi", "dt")
 RGB_FORMAT = "png"
 DEPTH_FORMAT = "16UC1; png compressed"  # compressed_image_transport's name for a 16-bit PNG; here: mm
 DEPTH_SCALE = 1000.0  # uint16 units per metre
@@ -162,8 +156,9 @@ class EpisodeRecord:
     def validate(self, path="<record>") -> None:
         """Shapes, dtypes, finite values and strictly increasing times; raises EpisodeError."""
         s, f, a = len(self.sample_times), len(self.frame_times), len(self.action_times)
+        c = len(PROPRIO_CHANNELS)
         checks = [
-            (IMU, self.samples.shape == (s, len(PROPRIO_CHANNELS)), f"samples {self.samples.shape}, want ({s}, 21)"),
+            (IMU, self.samples.shape == (s, c), f"samples {self.samples.shape}, want ({s}, {c})"),
             (ODOM, self.positions.shape == (s, 3), f"positions {self.positions.shape}, want ({s}, 3)"),
             (RGB, self.rgb.ndim == 4 and self.rgb.shape[0] == f and self.rgb.shape[3] == 3
              and self.rgb.dtype == np.uint8, f"rgb {self.rgb.shape} {self.rgb.dtype}, want ({f}, H, W, 3) uint8"),
@@ -379,7 +374,7 @@ def _last_good_message(path) -> tuple[str | None, float | None, str]:
         with open(path, "rb") as f:
             for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
                 topic, t = channel.topic, message.log_time / 1e9
-    except Exception as e:  # noqa: BLE001 - any failure of the low-level reader is the corruption we report
+    except Exception as e:
         return topic, t, f"{type(e).__name__}: {e}"
     return topic, t, ""
 
@@ -403,7 +398,7 @@ def read_metadata(path) -> dict:
                     return dict(m.metadata)
     except EpisodeError:
         raise
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise _corrupt(path, e) from e
     raise EpisodeError(path, None, None, f"no {META_NAME!r} metadata record")
 
@@ -473,7 +468,7 @@ def read_episode(path) -> EpisodeRecord:
                     events.append((ns, msg.data))
     except EpisodeError:
         raise
-    except Exception as e:  # noqa: BLE001 - the mcap library's errors (CRC, EOF, decode) all mean corruption
+    except Exception as e:
         # The seeking reader reads chunks ahead, so the place is found by a linear scan.
         raise _corrupt(path, e) from e
     if meta is None:

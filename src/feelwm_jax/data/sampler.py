@@ -177,7 +177,7 @@ class DatasetSource:
         tvalid = np.asarray(a["targets_valid"][fut.ravel()]).reshape(fut.shape)
         labels = np.asarray(a["labels"][fut.ravel()]).reshape(fut.shape)
         valid = exists[:, t:] & tvalid
-        f32 = lambda x: np.ascontiguousarray(x, np.float32)  # noqa: E731
+        f32 = lambda x: np.ascontiguousarray(x, np.float32)
         return Batch(f32(tokens), f32(proprio), f32(actions), f32(np.where(valid[..., None], targets, 0.0)),
                      f32(np.where(valid, labels, 0.0)), f32(valid))
 

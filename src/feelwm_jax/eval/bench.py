@@ -52,7 +52,8 @@ def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: st
     from feelwm_jax import model, plan
     from feelwm_jax.config import get_preset
     from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+    from feelwm_jax.schema import PROPRIO_CHANNELS
+    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
     c = len(PROPRIO_CHANNELS)
     mcfg = dataclasses.replace(get_preset(preset).model, proprio_channels=c)

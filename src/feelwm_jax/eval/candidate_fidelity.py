@@ -89,7 +89,7 @@ def arc_summary(pred_sim: np.ndarray, true_sim: np.ndarray, yaw_rates: np.ndarra
     """Per state [S, K] over the arc sweep: the yaw rate where predicted and true similarity peak, their
     signed difference (rad/s, positive: the model prefers turning further left), the Spearman, and the mean
     z-scored curves (for the plot)."""
-    z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)  # noqa: E731
+    z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)
     best_p, best_t = yaw_rates[np.argmax(pred_sim, 1)], yaw_rates[np.argmax(true_sim, 1)]
     rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
     rho = rho[np.isfinite(rho)]
@@ -119,7 +119,7 @@ _DATA_STATE = ("qpos", "qvel", "ctrl", "time", "qacc_warmstart", "act")
 def replicate_states(base: State, states: State, k: int) -> State:
     """Each of n worlds' states k times, in the Data of an env built for n k worlds (``base``: any of its
     states; Warp sizes its Data by the world count, so a plain ``jnp.repeat`` of the Data would not step)."""
-    rep = lambda x: jnp.repeat(x, k, axis=0)  # noqa: E731
+    rep = lambda x: jnp.repeat(x, k, axis=0)
     data = base.data.replace(**{f: rep(getattr(states.data, f)) for f in _DATA_STATE})
     return State(data, *(jax.tree.map(rep, x) for x in (states.obs, states.reward, states.done, states.metrics,
                                                          states.info)))
@@ -255,7 +255,7 @@ def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates
     (with the risk's spread: std over each state's candidates, mean over states)."""
     out = {**ranking_summary(sim, true_sim, elite_fraction, turn), "arcs": arc_summary(arc_sim, arc_true, yaw_rates)}
     if risk is not None:
-        score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)  # noqa: E731
+        score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)
         out["score"] = {**ranking_summary(score(sim, risk), true_sim, elite_fraction, turn),
                         "lambda_fail": lambda_fail, "risk_std_floor": risk_std_floor,
                         "risk_mean": float(np.mean(risk)), "risk_spread": float(np.mean(np.std(risk, axis=1))),
@@ -303,7 +303,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
             sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
             turn = np.asarray(jax.device_get(jnp.sum(actions[..., 2], -1)))
             live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
-            keep = lambda x, live=live: None if x is None else np.asarray(x)[live]  # noqa: E731
+            keep = lambda x, live=live: None if x is None else np.asarray(x)[live]
             preds, a_pred = {}, {}
             for name, (params, _) in models.items():
                 preds[name] = tuple(map(keep, jax.device_get(predictors[name](params, ls, actions))))

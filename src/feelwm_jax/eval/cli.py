@@ -35,7 +35,7 @@ def cmd_eval_closed_loop(args) -> int:
             encoder, stats = shared_encoder(models)
         else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
             from feelwm_jax.encoders.benchmark import PRESET_SIZES
-            from feelwm_jax.sim.env import PROPRIO_CHANNELS
+            from feelwm_jax.schema import PROPRIO_CHANNELS
 
             grid, dim = PRESET_SIZES["cpu"]
             encoder = encoders.load(args.encoder, args.encoder_weights,

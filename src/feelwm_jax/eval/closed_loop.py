@@ -210,7 +210,7 @@ class ClosedLoop:
         return tokens, proprio, rgb
 
     def _fresh_context(self, tokens, proprio, poses):
-        rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)  # noqa: E731
+        rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)
         return rep(tokens), rep(proprio), rep(poses)
 
     def init(self, env_state: State, key) -> LoopState:
@@ -295,7 +295,7 @@ class ClosedLoop:
         tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state)[:2],
                                        lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
         fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, pose3(state.obs["pose"]))
-        sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
+        sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
         # Every world replans every replan_every steps; a world restarted between two replans gets its own
@@ -319,7 +319,7 @@ class ClosedLoop:
             action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
         state = self._on_every_device(jax.vmap(env.step))(state, action)
         tokens, proprio, rgb = self.observe(state)
-        push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
+        push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)
         xy_yaw = pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
                                                                 self.cfg.pass_corridor))(

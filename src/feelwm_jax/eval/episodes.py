@@ -22,7 +22,8 @@ from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import Route, as_route
 from feelwm_jax.sim.world import build_world, with_routes
 
@@ -193,7 +194,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
                       "rule": f"next goal when the privileged position is within {loop_cfg.goal_radius:g} m "
                               "of the current goal's recorded position, or past it (beyond its cross-line) within "
                               f"{loop_cfg.pass_corridor:g} m of it (one per control step)"}}
-    scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads  # noqa: E731 - has a risk term
+    scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads
     mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if scored(m) else None,
               "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]
     return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info, route)

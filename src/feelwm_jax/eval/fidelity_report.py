@@ -54,7 +54,7 @@ def plot_loss(offline: dict, path) -> Path:
             if c is None:
                 continue
             h = np.arange(1, len(c["loss"]) + 1)
-            f = lambda v: np.asarray([np.nan if x is None else x for x in v], float)  # noqa: E731
+            f = lambda v: np.asarray([np.nan if x is None else x for x in v], float)
             ax.plot(h, f(c["loss"]), color=f"C{i}", label=f"{name}")
             ax.plot(h, f(c["loss_shuffled"]), color=f"C{i}", ls=":", label=f"{name}, shuffled actions")
             if i == 0:

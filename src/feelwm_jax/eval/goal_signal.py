@@ -98,7 +98,7 @@ def line_pose(points, s, lookahead: float = 1.2) -> np.ndarray:
     stretch). s [...] -> [..., 3]."""
     pts, cum = _line(points)
     s = np.clip(np.asarray(s, np.float64), 0.0, cum[-1])
-    at = lambda q: np.stack([np.interp(q, cum, pts[:, 0]), np.interp(q, cum, pts[:, 1])], -1)  # noqa: E731
+    at = lambda q: np.stack([np.interp(q, cum, pts[:, 0]), np.interp(q, cum, pts[:, 1])], -1)
     b = at(np.minimum(s + lookahead, cum[-1]))
     a = at(np.minimum(s, cum[-1] - lookahead))
     return np.concatenate([at(s), np.arctan2(b[..., 1] - a[..., 1], b[..., 0] - a[..., 0])[..., None]], -1)
@@ -187,7 +187,7 @@ def render_route_views(renderer, route, cfg: GoalSignalConfig) -> RouteViews:
     parts = [ends.reshape(-1, 3), valid_goals.reshape(-1, 3), sweep.reshape(-1, 3), sweep_goal,
              a_ends.reshape(-1, 3), np.nan_to_num(a_goals, nan=0.0)]
     rgb, depth = renderer.render_many(np.concatenate(parts))
-    split = lambda a: np.split(a, np.cumsum([len(p) for p in parts[:-1]]))  # noqa: E731
+    split = lambda a: np.split(a, np.cumsum([len(p) for p in parts[:-1]]))
     (er, gr, sr, sgr, ar, agr), (ed, gd, sd, sgd, ad, agd) = split(rgb), split(depth)
     frame = rgb.shape[1:]
     missing = np.isnan(goals[..., 0])
@@ -546,7 +546,7 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     sample = arcs.sampler(fit_cfg.batch, fit_cfg.seed)
     if approach:  # steps alternate: where to turn (arcs), how far to drive (approach)
         samplers = (sample, groups.sampler(fit_cfg.batch, fit_cfg.seed + 1))
-        sample = lambda i: samplers[i % 2](i // 2)  # noqa: E731
+        sample = lambda i: samplers[i % 2](i // 2)
     params, losses = conv.fit(sample, conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
     meta = {"terrain_seeds": [int(s) for s in seeds], "repeats": repeats, "routes": list(routes),

@@ -26,7 +26,8 @@ import numpy as np
 
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 # Goal images every 5 m of the reference traversal: at this spacing the straight lines between goal
 # positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
@@ -125,7 +126,7 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     poses = jnp.asarray([r.start_pose for r in rs], jnp.float32)
     route_ids = jnp.asarray([env.route_names.index(r) for r in routes], jnp.int32)
     state = benv.reset_at(jax.random.split(jax.random.key(0), len(routes)), poses, route_ids)
-    policy = lambda p, s: reference_action(env, p, s, speed)  # noqa: E731
+    policy = lambda p, s: reference_action(env, p, s, speed)
     chunk = make_drive_chunk(benv, chunk_steps, policy=policy, render=True)
     pstate = jnp.zeros(len(routes))
     rgb0, depth0 = (np.asarray(a) for a in benv.render(state))
@@ -180,7 +181,7 @@ def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, s
     by_name = {r.name: r for r in (as_route(x) for x in routes)}
     routes = list(by_name)
     cache_dir = Path(cache_dir)
-    path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"  # noqa: E731
+    path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"
     have = {}
     for r in routes:
         if path(r).exists():

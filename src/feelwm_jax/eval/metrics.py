@@ -47,7 +47,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 from scipy import stats
 
-from feelwm_jax.sim.env import FAILURES
+from feelwm_jax.schema import FAILURES
 
 Z95 = 1.959963984540054  # standard normal 0.975 quantile
 

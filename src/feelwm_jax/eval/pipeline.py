@@ -115,7 +115,7 @@ def shared_encoder(models):
     if not models:
         raise ValueError("no models given")
     first = models[0]
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
+    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     for m in models:
         if m.model_cfg.proprio_channels != len(PROPRIO_CHANNELS):

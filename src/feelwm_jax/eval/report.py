@@ -19,8 +19,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.drive import write_video
-from feelwm_jax.sim.env import FAILURES
 from feelwm_jax.sim.spec import SpecError
 from feelwm_jax.sim.terrain import Terrain, bilinear, save_map_png
 

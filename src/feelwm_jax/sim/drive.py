@@ -15,7 +15,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import init_policy_batch, make_drive_chunk
 
 
@@ -117,7 +118,7 @@ def run_sim_command(world: str, num_worlds: int, seconds: float, out: str, seed:
     from feelwm_jax.sim.terrain import save_map_png
     from feelwm_jax.sim.world import build_world
 
-    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)
     cfg = EnvConfig(start=world, episode_seconds=episode_seconds)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)

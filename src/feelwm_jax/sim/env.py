@@ -18,17 +18,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from feelwm_jax.schema import FAILURES, HUSKY, PROPRIO_CHANNELS, WHEEL_JOINTS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.terrain import bilinear
 from feelwm_jax.sim.world import TIMESTEP, World, build_world
 
-# Proprio channels of one 100 Hz sample, in order (21 = ModelConfig.proprio_channels).
-PROPRIO_CHANNELS = (
-    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
-    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
-    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
-)
-FAILURES = ("rollover", "collision", "stall", "diverged")
+# Positions in a proprio sample (schema.PROPRIO_CHANNELS) that the env itself reads.
+_GYRO_Z, _ROLL, _YAW, _GROUND_SPEED = (HUSKY.index(c) for c in ("gyro_z", "roll", "yaw", "ground_speed"))
 
 
 @dataclass(frozen=True)
@@ -119,7 +115,7 @@ class RoughTerrainEnv:
         self._start_routes = jnp.arange(len(names)) if cfg.start == "all" else jnp.array([names.index(cfg.start)])
         kmax = max(len(r.reference) for r in self.world.routes.values())
         gmax = max(len(r.goals) for r in self.world.routes.values())
-        pad = lambda pts, k: np.array(list(pts) + [pts[-1]] * (k - len(pts)), np.float32)  # noqa: E731
+        pad = lambda pts, k: np.array(list(pts) + [pts[-1]] * (k - len(pts)), np.float32)
         self.ref_points = jnp.asarray(np.stack([pad(self.world.routes[n].reference, kmax) for n in names]))
         self.ref_counts = jnp.asarray([len(self.world.routes[n].reference) for n in names])
         self.goal_points = jnp.asarray(np.stack([pad(self.world.routes[n].goals, gmax) for n in names]))
@@ -129,7 +125,12 @@ class RoughTerrainEnv:
         self._origin, self._res = t.origin, t.resolution
         self._extent = t.extent
         self._ids = self.world.ids
-        self._wheel_offsets = jnp.array([[0.256, 0.2775], [0.256, -0.2775], [-0.256, 0.2775], [-0.256, -0.2775]])
+        # Wheel centres in the chassis frame, from the robot's model file (its wheel bodies' positions).
+        wheel_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, w) for w in WHEEL_JOINTS]
+        offsets = m.body_pos[wheel_bodies, :2]  # FL, FR, RL, RR
+        self._wheel_offsets = jnp.asarray(offsets, jnp.float32)
+        self._wheelbase = float(offsets[0, 0] - offsets[2, 0])
+        self._track = float(offsets[0, 1] - offsets[1, 1])
         self._render_ctx: dict[int, Any] = {}
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
@@ -158,8 +159,8 @@ class RoughTerrainEnv:
         hw = self.ground_height(wx, wy)
         front, rear = 0.5 * (hw[0] + hw[1]), 0.5 * (hw[2] + hw[3])
         left, right = 0.5 * (hw[0] + hw[2]), 0.5 * (hw[1] + hw[3])
-        pitch = jnp.arctan2(rear - front, 2 * 0.256)
-        roll = jnp.arctan2(left - right, 2 * 0.2775)
+        pitch = jnp.arctan2(rear - front, self._wheelbase)
+        roll = jnp.arctan2(left - right, self._track)
         z = jnp.max(hw) + self.cfg.control.wheel_radius + 0.01
         quat = ctl.quat_from_rpy(roll, pitch, yaw)
         return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.mj_model.nq - 7)])
@@ -273,7 +274,7 @@ class RoughTerrainEnv:
             qacc_warmstart=jnp.where(state.done, fd.qacc_warmstart, d.qacc_warmstart),
             act=jnp.where(state.done, fd.act, d.act))
         data = self.place(data)
-        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)  # noqa: E731
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)
         info = pick(fresh.info, state.info)
         info["key"] = key  # every world advances its key, so later resets draw new starts
         return State(data, pick(fresh.obs, state.obs), jnp.zeros_like(state.reward), jnp.zeros((), bool),
@@ -291,7 +292,7 @@ class RoughTerrainEnv:
 
         def substep(carry, _):
             data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
-            yaw_rate = window[-1, 5]  # body z rate from the gyro (the last sample)
+            yaw_rate = window[-1, _GYRO_Z]  # body z rate from the gyro (the last sample)
             wheels, yaw_int = ctl.twist_to_wheels(v_cmd, omega_cmd, yaw_rate, yaw_int, TIMESTEP, cfg.control)
             data = data.replace(ctrl=wheels)
             prev_qpos, prev_qvel = data.qpos, data.qvel
@@ -305,12 +306,12 @@ class RoughTerrainEnv:
                                 qacc_warmstart=jnp.where(diverged, 0.0, data.qacc_warmstart))
             sample = jnp.where(diverged, 0.0, self.read_sample(data))
             window = jnp.concatenate([window[1:], sample[None].astype(window.dtype)])
-            rpy = sample[9:12]
+            rpy = sample[_ROLL:_YAW + 1]
             q = data.qpos[3:7]
             rollover = (jnp.max(jnp.abs(rpy[:2])) > jnp.deg2rad(cfg.rollover_deg)) | (
                 ctl.up_z_from_quat(q) < cfg.rollover_up_z)
             collision = data.sensordata[self._ids["chassis_contact"]] > 0
-            ground = sample[20]
+            ground = sample[_GROUND_SPEED]
             # Wheels spinning against an obstacle shake the body, so the stall test uses a 0.25 s moving
             # average of the ground speed rather than the instantaneous one.
             ground_avg = ground_avg + (ground - ground_avg) * (TIMESTEP / 0.25)

@@ -107,7 +107,7 @@ def make_drive_chunk(benv: BatchedEnv, steps: int, policy=None, render: bool = T
     env = benv.env
     if policy is None:
         cfg = ExploreConfig()
-        policy = lambda p, s: explore_action(env, cfg, p, s)  # noqa: E731
+        policy = lambda p, s: explore_action(env, cfg, p, s)
     rc = env.render_context(benv.num_worlds) if render else None
     n = env.cfg.substeps
 

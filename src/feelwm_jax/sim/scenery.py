@@ -207,7 +207,7 @@ def building(b: dict) -> list[VisualGeom]:
     x, y = b["pos"]
     yaw = float(b.get("yaw", 0.0))
     c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-    at = lambda dx, dy, z: (x + c * dx - s * dy, y + s * dx + c * dy, z)  # noqa: E731
+    at = lambda dx, dy, z: (x + c * dx - s * dy, y + s * dx + c * dy, z)
     kind = b["kind"]
     if kind == "barn":
         return [VisualGeom("box", at(0, 0, 2.0), (5.0, 3.5, 2.0), (0.62, 0.14, 0.10, 1), (0, 0, yaw), "wall"),

@@ -279,7 +279,7 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
 
     h = h.astype(np.float32)
     origin = (0.0, 0.0)
-    ground = lambda x, y: float(bilinear(h, origin, res, np.float64(x), np.float64(y)))  # noqa: E731
+    ground = lambda x, y: float(bilinear(h, origin, res, np.float64(x), np.float64(y)))
     geoms = []
     for kind, where, r in obstacles:
         if kind == "rock":
@@ -371,7 +371,7 @@ def _paint_texture(h, rough, slope, ditch, base, tex_res, rng) -> np.ndarray:
     [ty, tx, 3] (grass shades, dirt patches, trails): brown-grey gravel where it is rough, bare dirt on
     steep slopes, dark mud in ditches, hill-shaded so relief reads."""
     ty, tx = base.shape[:2]
-    up = lambda a: cv2.resize(a.astype(np.float32), (tx, ty), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    up = lambda a: cv2.resize(a.astype(np.float32), (tx, ty), interpolation=cv2.INTER_LINEAR)
     hh, rr, ss = up(h), up(rough), up(slope)
     dd = up(ditch.astype(np.float32))
     gravel = np.array([0.55, 0.50, 0.42])
