@@ -9,7 +9,8 @@ import pytest
 from feelwm_jax.config import get_preset
 from feelwm_jax.data.dataset import DatasetError, build_dataset, load_manifest, open_arrays
 from feelwm_jax.data.mcap_io import write_episode
-from feelwm_jax.data.sampler import DTS, DatasetSource, integrate_pose_changes, pose_change
+from feelwm_jax.data.sampler import DTS, DatasetSource
+from feelwm_jax.geometry import integrate_pose_changes, pose_change
 from recorded import CH, make_record, true_pose
 
 TINY = dataclasses.replace(get_preset("tiny").model, proprio_channels=21)  # the robot's 21 channels

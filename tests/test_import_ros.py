@@ -14,7 +14,7 @@ from feelwm_jax.data import resample as rs
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
 from feelwm_jax.data.mcap_io import read_episode
-from feelwm_jax.data.sampler import integrate_pose_changes
+from feelwm_jax.geometry import integrate_pose_changes
 from feelwm_jax.schema import PROPRIO_CHANNELS
 from recorded import true_pose
 

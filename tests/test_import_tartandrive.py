@@ -13,7 +13,7 @@ from feelwm_jax.cli import main as feelwm
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.data.import_tartandrive import RPM_TO_RAD_S, import_runs
 from feelwm_jax.data.mcap_io import read_episode
-from feelwm_jax.data.sampler import integrate_pose_changes
+from feelwm_jax.geometry import integrate_pose_changes
 from feelwm_jax.schema import PROPRIO_CHANNELS
 from recorded import true_pose
 

@@ -243,13 +243,5 @@ def test_control_helpers_roundtrip():
     for dy in (-0.01, 0.0, 0.01):
         v2, om2 = ctl.pose_change_to_twist(jnp.array([0.05, dy, 0.06, 0.1]), cfg)
         assert abs(float(om2) - 0.6) < 1e-5 and abs(float(v2) - 0.5) < 1e-3
-    q = ctl.quat_from_rpy(0.1, -0.2, 2.5)
-    np.testing.assert_allclose(np.asarray(ctl.rpy_from_quat(q)), [0.1, -0.2, 2.5], atol=1e-5)
-    pts = jnp.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [4.0, 3.0]])
-    s, i, d = ctl.project_on_polyline(pts, 3, jnp.array([4.5, 1.0]))
-    assert float(s) == pytest.approx(5.0) and float(d) == pytest.approx(0.5)
-    p, heading = ctl.point_at_arclength(pts, 3, 5.5)
-    np.testing.assert_allclose(np.asarray(p), [4.0, 1.5], atol=1e-6)
-    assert float(heading) == pytest.approx(np.pi / 2)
     act, bad = ctl.sanitize_action(jnp.array([jnp.inf, 0.0, 0.0, 0.1]), cfg)
     assert int(bad) == 1 and np.all(np.isfinite(np.asarray(act)))

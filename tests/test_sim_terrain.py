@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from feelwm_jax.geometry import project_on_polyline
 from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim import routes as R
 from feelwm_jax.sim import terrain as T
@@ -66,7 +67,7 @@ def test_park_route_is_safe_and_trees_keep_clear_of_routes(offroad):
     lines = R.all_route_lines("offroad")
     for g in ter.obstacles:
         if g.kind == "capsule" and g.euler == (0, 0, 0):  # trees
-            d = min(T._dist_to_polyline(np.array(g.pos[:2]), line) for line in lines)
+            d = min(project_on_polyline(line, np.array(g.pos[:2]))[2] for line in lines)
             assert d >= 2.5
 
 

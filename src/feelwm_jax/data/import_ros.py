@@ -37,14 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from feelwm_jax.data import resample as rs
-from feelwm_jax.data.mcap_io import (
-    EpisodeRecord,
-    ground_speed,
-    quat_from_rpy,
-    rpy_from_quat,
-    write_episode,
-)
-from feelwm_jax.data.sampler import pose_change
+from feelwm_jax.data.mcap_io import EpisodeRecord, write_episode
+from feelwm_jax.geometry import ground_speed, pose_change, quat_from_rpy, rpy_from_quat
 from feelwm_jax.schema import PROPRIO_CHANNELS, WHEEL_JOINTS
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -283,7 +277,7 @@ def episodes_from_streams(st: Streams, cfg: ImportConfig, source: str) -> tuple[
             samples[:, 12:16] = j[:, :4]
             if "wheel_trq_fl" not in missing:
                 samples[:, 16:20] = j[:, 4:]
-        samples[:, 20] = ground_speed(quat_from_rpy(rpy), odom[:, 6:9])
+        samples[:, PROPRIO_CHANNELS.index("ground_speed")] = ground_speed(quat_from_rpy(rpy), odom[:, 6:9])
         pick = rs.nearest(st.image_t, fgrid, cfg.max_gap_s / 2)
         if (pick < 0).any():  # cannot happen inside a covered piece; kept as a guard
             raise ImportLogError(f"{source}: no image within {cfg.max_gap_s / 2:g} s of t={fgrid[pick < 0][0]:.3f} s")

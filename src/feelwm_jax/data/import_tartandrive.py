@@ -33,7 +33,7 @@ import numpy as np
 
 from feelwm_jax.data import resample as rs
 from feelwm_jax.data.import_ros import ImportConfig, ImportLogError, Streams, episodes_from_streams, run_imports
-from feelwm_jax.data.mcap_io import rpy_from_quat
+from feelwm_jax.geometry import rpy_from_quat
 
 IMU_FOLDERS = ("multisense_imu", "novatel_imu")
 ODOM_FOLDERS = ("gps_odom", "super_odom", "tartanvo_odom")

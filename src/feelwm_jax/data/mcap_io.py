@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.geometry import ground_speed, quat_from_rpy, rpy_from_quat
 from feelwm_jax.schema import ACTION_LABELS, PROPRIO_CHANNELS, WHEEL_JOINTS
 
 SCHEMA_VERSION = "1"
@@ -202,35 +203,6 @@ def _check_finite(path, topic, values: np.ndarray, times) -> None:
     if bad.any():
         i = int(np.argmax(bad))
         raise EpisodeError(path, topic, float(times[i]), f"non-finite value (NaN or inf) in {values[i].tolist()}")
-
-
-# ----------------------------------------------------------------------------------------------- maths
-
-
-def quat_from_rpy(rpy: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) [..., 4] from ZYX roll, pitch, yaw [..., 3] (the sim's ``control.quat_from_rpy``)."""
-    rpy = np.asarray(rpy, np.float64)
-    cr, sr = np.cos(rpy[..., 0] / 2), np.sin(rpy[..., 0] / 2)
-    cp, sp = np.cos(rpy[..., 1] / 2), np.sin(rpy[..., 1] / 2)
-    cy, sy = np.cos(rpy[..., 2] / 2), np.sin(rpy[..., 2] / 2)
-    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy], axis=-1)
-
-
-def rpy_from_quat(q: np.ndarray) -> np.ndarray:
-    """ZYX (roll, pitch, yaw) [..., 3] of (w, x, y, z) quaternions [..., 4] (the sim's formula)."""
-    w, x, y, z = (q[..., i] for i in range(4))
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
-
-
-def ground_speed(q: np.ndarray, vel_body: np.ndarray) -> np.ndarray:
-    """Horizontal norm of R(q) @ v [...]: the sim's ground speed from orientation and body velocity."""
-    w, u = q[..., :1], q[..., 1:]
-    world = vel_body + 2.0 * np.cross(u, np.cross(u, vel_body) + w * vel_body)
-    return np.hypot(world[..., 0], world[..., 1])
 
 
 # ----------------------------------------------------------------------------------------------- writing

@@ -24,27 +24,9 @@ import numpy as np
 from feelwm_jax.batch import Batch
 from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.dataset import DatasetError, load_manifest, open_arrays
+from feelwm_jax.geometry import pose_change
 
 DTS = (0.1, 0.2, 0.5, 1.0)  # s (paper)
-
-
-def pose_change(p0, p1, xp=np):
-    """Body-frame (dx, dy, dpsi) taking pose p0 = (x, y, yaw) to p1, for arrays [..., 3] (numpy, or
-    jax.numpy via ``xp``: the closed loop builds its context actions with the same definition)."""
-    d = p1[..., :2] - p0[..., :2]
-    c, s = xp.cos(p0[..., 2]), xp.sin(p0[..., 2])
-    dpsi = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
-    return xp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dpsi], -1)
-
-
-def integrate_pose_changes(p0: np.ndarray, changes: np.ndarray) -> np.ndarray:
-    """Inverse of ``pose_change`` along a sequence: poses [K + 1, 3] from a start pose and K changes."""
-    poses = [np.asarray(p0, np.float64)]
-    for dx, dy, dpsi in changes[:, :3]:
-        x, y, yaw = poses[-1]
-        c, s = np.cos(yaw), np.sin(yaw)
-        poses.append(np.array([x + c * dx - s * dy, y + s * dx + c * dy, yaw + dpsi]))
-    return np.stack(poses)
 
 
 @dataclass

@@ -37,9 +37,9 @@ from jax.sharding import PartitionSpec as P
 from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import ModelConfig
-from feelwm_jax.data.sampler import pose_change
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
+from feelwm_jax.geometry import pose_change
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
 from feelwm_jax.sim.explore import reference_action

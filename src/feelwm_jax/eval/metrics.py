@@ -47,6 +47,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 from scipy import stats
 
+from feelwm_jax.geometry import project_on_polyline
 from feelwm_jax.schema import FAILURES
 
 Z95 = 1.959963984540054  # standard normal 0.975 quantile
@@ -56,22 +57,6 @@ CONTINUOUS_METRICS = ("progress", "closest_to_goal", "cross_track", "roughness",
 
 
 # ------------------------------------------------------------------------------------------- per episode
-
-
-def _polyline_arclength(ref: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length of the closest point on polyline ``ref`` [K, 2] for each point of ``pts`` [T, 2], and the
-    distance to it."""
-    a, b = ref[:-1], ref[1:]
-    d = b - a
-    seg_len = np.hypot(d[:, 0], d[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    rel = pts[:, None, :] - a[None]  # [T, K-1, 2]
-    t = np.clip(np.sum(rel * d[None], -1) / np.maximum(seg_len**2, 1e-12)[None], 0.0, 1.0)
-    proj = a[None] + t[..., None] * d[None]
-    dist = np.linalg.norm(proj - pts[:, None, :], axis=-1)
-    i = np.argmin(dist, axis=1)
-    rows = np.arange(len(pts))
-    return cum[i] + t[rows, i] * seg_len[i], dist[rows, i]
 
 
 def _failure_times(failures) -> dict[str, float | None]:
@@ -119,7 +104,7 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
 
     # progress
     length = float(np.hypot(*np.diff(ref, axis=0).T).sum())
-    s, off = _polyline_arclength(ref, xy)
+    s, _, off = project_on_polyline(ref, xy)
     cross_track = float(off.mean())
     s = s[off <= corridor_m]
     progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 and s.size else 0.0

@@ -33,7 +33,7 @@ import jax
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
-from feelwm_jax.data.sampler import integrate_pose_changes, pose_change
+from feelwm_jax.geometry import integrate_pose_changes, pose_change
 
 CAMERA_HZ = 10.0  # frames per second of the datasets (the control rate of the recorded driving)
 QUERY_FORMAT = 1

@@ -100,49 +100,6 @@ def world_to_body(dxy_world, yaw):
     return jnp.stack([c * dxy_world[0] + s * dxy_world[1], -s * dxy_world[0] + c * dxy_world[1]])
 
 
-def wrap_angle(a):
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
-# --------------------------------------------------------------------------------- polylines (padded)
-
-
-def project_on_polyline(points, n, p):
-    """Closest point of the first ``n`` points' polyline to p. points: [K, 2] padded.
-    Returns (arc length s, segment index, distance)."""
-    a, b = points[:-1], points[1:]
-    d = b - a
-    seg_len = jnp.sqrt(jnp.sum(d * d, -1))
-    t = jnp.clip(jnp.sum((p - a) * d, -1) / jnp.maximum(seg_len**2, 1e-12), 0.0, 1.0)
-    proj = a + t[:, None] * d
-    dist = jnp.sqrt(jnp.sum((proj - p) ** 2, -1))
-    valid = jnp.arange(points.shape[0] - 1) < (n - 1)
-    dist = jnp.where(valid, dist, jnp.inf)
-    i = jnp.argmin(dist)
-    cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.where(valid, seg_len, 0.0))])
-    return cum[i] + t[i] * seg_len[i], i, dist[i]
-
-
-def point_at_arclength(points, n, s):
-    """The point at arc length s along the polyline (clamped to its ends), and the segment heading there."""
-    a, b = points[:-1], points[1:]
-    d = b - a
-    valid = jnp.arange(points.shape[0] - 1) < (n - 1)
-    seg_len = jnp.where(valid, jnp.sqrt(jnp.sum(d * d, -1)), 0.0)
-    cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg_len)])
-    total = cum[-1]
-    s = jnp.clip(s, 0.0, total)
-    i = jnp.clip(jnp.searchsorted(cum, s, side="right") - 1, 0, jnp.maximum(n - 2, 0))
-    t = (s - cum[i]) / jnp.maximum(seg_len[i], 1e-9)
-    return a[i] + t * d[i], jnp.arctan2(d[i, 1], d[i, 0])
-
-
-def polyline_length(points, n):
-    d = points[1:] - points[:-1]
-    valid = jnp.arange(points.shape[0] - 1) < (n - 1)
-    return jnp.sum(jnp.where(valid, jnp.sqrt(jnp.sum(d * d, -1)), 0.0))
-
-
 def pursue_point(pose_xy, yaw, target_xy, speed, cfg: ControlConfig, gain: float = 1.5):
     """(v, omega) that steers toward a world point at the given speed: heading error times a gain,
     slowing down for large errors so sharp turns are taken nearly in place."""
@@ -151,32 +108,3 @@ def pursue_point(pose_xy, yaw, target_xy, speed, cfg: ControlConfig, gain: float
     omega = jnp.clip(gain * err, -cfg.omega_max, cfg.omega_max)
     v = speed * jnp.clip(jnp.cos(err), 0.0, 1.0)
     return v, omega
-
-
-def quat_from_rpy(roll, pitch, yaw):
-    cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
-    cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
-    cy, sy = jnp.cos(yaw / 2), jnp.sin(yaw / 2)
-    return jnp.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                      cr * cp * sy - sr * sp * cy])
-
-
-def rpy_from_quat(q):
-    """(roll, pitch, yaw) of a (w, x, y, z) quaternion, ZYX convention."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return jnp.stack([roll, pitch, yaw])
-
-
-def rotate_body_to_world(q, v):
-    """Rotate a body-frame vector into the world frame by the (w, x, y, z) quaternion q."""
-    w, u = q[0], q[1:]
-    return v + 2.0 * jnp.cross(u, jnp.cross(u, v) + w * v)
-
-
-def up_z_from_quat(q):
-    """z component of the body's up axis in the world frame (1 upright, 0 on its side)."""
-    x, y = q[1], q[2]
-    return 1 - 2 * (x * x + y * y)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from feelwm_jax import geometry as geo
 from feelwm_jax.schema import FAILURES, HUSKY, PROPRIO_CHANNELS, WHEEL_JOINTS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.terrain import bilinear
@@ -162,7 +163,7 @@ class RoughTerrainEnv:
         pitch = jnp.arctan2(rear - front, self._wheelbase)
         roll = jnp.arctan2(left - right, self._track)
         z = jnp.max(hw) + self.cfg.control.wheel_radius + 0.01
-        quat = ctl.quat_from_rpy(roll, pitch, yaw)
+        quat = geo.quat_from_rpy(jnp.stack([roll, pitch, yaw]), jnp)
         return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.mj_model.nq - 7)])
 
     def _start_pose(self, key, route):
@@ -171,8 +172,8 @@ class RoughTerrainEnv:
         if self.cfg.start_mode == "route_start":
             xy, heading = pts[0], jnp.arctan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
             return xy, heading
-        s = jax.random.uniform(k1, (), minval=0.0, maxval=0.8) * ctl.polyline_length(pts, n)
-        xy, heading = ctl.point_at_arclength(pts, n, s)
+        s = jax.random.uniform(k1, (), minval=0.0, maxval=0.8) * geo.polyline_length(pts, n, jnp)
+        xy, heading = geo.point_at_arclength(pts, s, n, jnp)
         lateral = jax.random.uniform(k2, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_xy
         xy = xy + lateral * jnp.stack([-jnp.sin(heading), jnp.cos(heading)])
         heading = heading + jax.random.uniform(k3, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_yaw
@@ -181,19 +182,20 @@ class RoughTerrainEnv:
     def read_sample(self, data):
         """One 100 Hz proprio sample [C] from the sensors (body frame; IMU specific force includes gravity)."""
         sd, ids = data.sensordata, self._ids
-        rpy = ctl.rpy_from_quat(sd[ids["base_quat"]:ids["base_quat"] + 4])
+        quat = sd[ids["base_quat"]:ids["base_quat"] + 4]
+        rpy = geo.rpy_from_quat(quat, jnp)
         wheels = jnp.stack([sd[ids[f"wheel_{w}_vel"]] for w in ("fl", "fr", "rl", "rr")])
         torques = jnp.stack([sd[ids[f"wheel_{w}_trq"]] for w in ("fl", "fr", "rl", "rr")])
         # Ground speed: the horizontal part of the IMU's velocity in the world frame, so that it can be
         # recomputed exactly from a log's orientation and body velocity (nav_msgs/Odometry).
         vel = sd[ids["imu_vel"]:ids["imu_vel"] + 3]
-        ground = jnp.linalg.norm(ctl.rotate_body_to_world(sd[ids["base_quat"]:ids["base_quat"] + 4], vel)[:2])[None]
+        ground = jnp.linalg.norm(geo.rotate_body_to_world(quat, vel, jnp)[:2])[None]
         return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3],
                                 sd[ids["imu_vel"]:ids["imu_vel"] + 3], rpy, wheels, torques, ground])
 
     def pose(self, data):
         """(x, y, z, roll, pitch, yaw) of the base."""
-        return jnp.concatenate([data.qpos[:3], ctl.rpy_from_quat(data.qpos[3:7])])
+        return jnp.concatenate([data.qpos[:3], geo.rpy_from_quat(data.qpos[3:7], jnp)])
 
     # -------------------------------------------------------------------------------------- reset / step
 
@@ -214,7 +216,7 @@ class RoughTerrainEnv:
         if placed:
             data = self.place(data)
         zero = jnp.zeros((), jnp.float32)
-        s0, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], xy)
+        s0, _, _ = geo.project_on_polyline(self.ref_points[route], xy, self.ref_counts[route], jnp)
         obs = {
             "proprio": jnp.zeros((self.cfg.proprio_window, len(PROPRIO_CHANNELS)), jnp.float32),
             "pose": jnp.concatenate([qpos[:3], jnp.stack([zero, zero, heading])]).astype(jnp.float32),
@@ -309,7 +311,7 @@ class RoughTerrainEnv:
             rpy = sample[_ROLL:_YAW + 1]
             q = data.qpos[3:7]
             rollover = (jnp.max(jnp.abs(rpy[:2])) > jnp.deg2rad(cfg.rollover_deg)) | (
-                ctl.up_z_from_quat(q) < cfg.rollover_up_z)
+                geo.up_z_from_quat(q) < cfg.rollover_up_z)
             collision = data.sensordata[self._ids["chassis_contact"]] > 0
             ground = sample[_GROUND_SPEED]
             # Wheels spinning against an obstacle shake the body, so the stall test uses a 0.25 s moving
@@ -333,7 +335,7 @@ class RoughTerrainEnv:
 
         route = info["route"]
         pose = self.pose(data)
-        s_new, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], pose[:2])
+        s_new, _, _ = geo.project_on_polyline(self.ref_points[route], pose[:2], self.ref_counts[route], jnp)
         reward = s_new - info["route_s"]
         timeout = t >= cfg.episode_seconds - 0.5 * TIMESTEP  # half a step: the float32 clock drifts
         final_goal = self.goal_points[route, self.goal_counts[route] - 1]

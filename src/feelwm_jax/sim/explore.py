@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from feelwm_jax import geometry as geo
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, RoughTerrainEnv, State
 
@@ -80,10 +81,10 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     route = state.info["route"]
     ref, nref = env.ref_points[route], env.ref_counts[route]
     goals, ngoals = env.goal_points[route], env.goal_counts[route]
-    s_ref, _, _ = ctl.project_on_polyline(ref, nref, xy)
-    s_goal, _, _ = ctl.project_on_polyline(goals, ngoals, xy)
-    p_ref, _ = ctl.point_at_arclength(ref, nref, s_ref + cfg.lookahead)
-    p_goal, _ = ctl.point_at_arclength(goals, ngoals, s_goal + cfg.lookahead)
+    s_ref, _, _ = geo.project_on_polyline(ref, xy, nref, jnp)
+    s_goal, _, _ = geo.project_on_polyline(goals, xy, ngoals, jnp)
+    p_ref, _ = geo.point_at_arclength(ref, s_ref + cfg.lookahead, nref, jnp)
+    p_goal, _ = geo.point_at_arclength(goals, s_goal + cfg.lookahead, ngoals, jnp)
     target_xy = jnp.where(mode == 1, p_goal, p_ref)
     # Rotate the line of sight to the target by the heading offset.
     rel = target_xy - xy
@@ -142,8 +143,8 @@ def pursue_polyline(env: RoughTerrainEnv, points, n, state: State, speed: float,
     """Pure pursuit of the point ``lookahead`` metres past the closest point of a (padded) polyline, at a
     constant speed: one world's action (dx, dy, dpsi, dt)."""
     pose = state.obs["pose"]
-    s, _, _ = ctl.project_on_polyline(points, n, pose[:2])
-    target, _ = ctl.point_at_arclength(points, n, s + lookahead)
+    s, _, _ = geo.project_on_polyline(points, pose[:2], n, jnp)
+    target, _ = geo.point_at_arclength(points, s + lookahead, n, jnp)
     v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(speed), env.cfg.control)
     return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import geometry as geo
+
 LEGS = ("LF", "RF", "LH", "RH")
 # Per leg: +1 front / -1 hind, +1 left / -1 right.
 _FRONT = np.array([1.0, 1.0, -1.0, -1.0])
@@ -99,18 +101,11 @@ class TrotConfig:
 PHASE_OFFSET = np.array([0.0, 0.5, 0.5, 0.0])  # LF + RH, then RF + LH
 
 
-def _rpy(quat):
-    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
-    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
-    return roll, pitch
-
-
 def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
     """Servo targets [12] (actuator order: LF, RF, LH, RH x HAA, HFE, KFE) tracking ``cmd`` = (vx, vy, yaw rate)
     in the horizontal frame, at time ``t`` (s) of the trot clock. quat: the trunk's (w, x, y, z) in the world;
     vel_body, gyro: its linear and angular velocity in the trunk frame. Returns (ctrl, stance [4] bool)."""
-    roll, pitch = _rpy(quat)
+    roll, pitch = geo.rpy_from_quat(quat, jnp)[:2]
     tilt = _ry(pitch) @ _rx(roll)  # trunk frame -> horizontal frame
     v_h = tilt @ vel_body
     w_h = tilt @ gyro

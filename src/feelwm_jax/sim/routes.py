@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.geometry import project_on_polyline
 from feelwm_jax.sim.spec import SpecError, list_specs, read_spec
 
 
@@ -49,10 +50,7 @@ def section(route: Route, goal_index: int) -> Route:
     end = np.asarray(route.goals[goal_index])
     ref = np.asarray(route.reference)
     # The last reference vertex before the reference passes closest to the goal.
-    a, b = ref[:-1], ref[1:]
-    d = b - a
-    t = np.clip(np.sum((end - a) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-12), 0.0, 1.0)
-    k = int(np.argmin(np.linalg.norm(a + t[:, None] * d - end, axis=1)))
+    k = int(project_on_polyline(ref, end)[1])
     pts = [tuple(p) for p in ref[: k + 1].tolist()]
     if np.linalg.norm(np.asarray(pts[-1]) - end) > 1e-6:
         pts.append(tuple(end.tolist()))

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from feelwm_jax.geometry import project_on_polyline
 from feelwm_jax.sim import scenery as scenery_mod
 from feelwm_jax.sim.routes import all_route_lines, routes_in_world
 from feelwm_jax.sim.spec import SpecError, read_spec
@@ -335,7 +336,7 @@ def _place_trees(rng, hz, spec, ground) -> list[Obstacle]:
     while len(trees) < int(hz["count"]) and tries < 5000:
         tries += 1
         x, y = rng.uniform(x0 + 1, x1 - 1), rng.uniform(1, sy - 1)
-        if any(_dist_to_polyline(np.array([x, y]), line) < hz["keep_clear"] for line in lines):
+        if any(project_on_polyline(line, np.array([x, y]))[2] < hz["keep_clear"] for line in lines):
             continue
         if any(np.hypot(x - t.pos[0], y - t.pos[1]) < 2.0 for t in trees):
             continue
@@ -343,14 +344,6 @@ def _place_trees(rng, hz, spec, ground) -> list[Obstacle]:
         trees.append(Obstacle("capsule", (x, y, ground(x, y) + half - 0.2), (r, half), (0, 0, 0),
                               (0.30, 0.21, 0.12, 1)))
     return trees
-
-
-def _dist_to_polyline(p: np.ndarray, line: np.ndarray) -> float:
-    a, b = line[:-1], line[1:]
-    d = b - a
-    t = np.clip(((p - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
-    proj = a + t[:, None] * d
-    return float(np.min(np.hypot(*(proj - p).T)))
 
 
 def _slope_deg(h, res) -> np.ndarray:
