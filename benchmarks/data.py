@@ -25,7 +25,7 @@ import numpy as np
 
 def main(argv=None) -> int:
     from feelwm_jax import encoders, train
-    from feelwm_jax.benchmarking import machine, progress, time_compiled
+    from feelwm_jax.bench.timing import machine, progress, time_compiled
     from feelwm_jax.config import PRESETS, get_preset
     from feelwm_jax.data.dataset import build_dataset, load_manifest
     from feelwm_jax.data.sampler import DatasetSource

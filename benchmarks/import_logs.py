@@ -78,7 +78,7 @@ def write_drive_log(path: Path, seconds: float, width: int, height: int, seed: i
 
 
 def main(argv=None) -> int:
-    from feelwm_jax.benchmarking import machine, progress
+    from feelwm_jax.bench.timing import machine, progress
     from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
     from feelwm_jax.schema import WHEEL_JOINTS
 

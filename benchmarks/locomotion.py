@@ -24,7 +24,7 @@ import numpy as np
 def main(argv=None) -> int:
     import jax
 
-    from feelwm_jax.benchmarking import machine, progress
+    from feelwm_jax.bench.timing import machine, progress
     from feelwm_jax.sim import locomotion as lo
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

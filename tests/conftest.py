@@ -6,7 +6,7 @@ import jax
 import pytest
 
 from feelwm_jax import config, model, train
-from feelwm_jax.synthetic import SyntheticSource
+from feelwm_jax.data.synthetic import SyntheticSource
 
 # Steps of the shared tiny training run; one compiled train_step serves every test using it.
 TOTAL_STEPS = 200

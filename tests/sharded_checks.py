@@ -43,7 +43,7 @@ def train_checks() -> dict:
     """First ``feelwm train --distributed`` (its runtime must come up before any other JAX work), then the
     data-parallel step against the one-device step."""
     from feelwm_jax import checkpoint, config, parallel, train
-    from feelwm_jax.synthetic import SyntheticSource
+    from feelwm_jax.data.synthetic import SyntheticSource
 
     out = {"distributed": distributed_checks()}
 
@@ -139,7 +139,7 @@ def loop_checks() -> dict:
            "moved_m": float(jnp.max(jnp.linalg.norm(log1b["pose"][-1, :, :2] - log1["pose"][0, :, :2], axis=-1))),
            "state_split": ls4.tokens.sharding.spec[0] == parallel.WORLDS,
            "compiles": run4._cache_size()}
-    from feelwm_jax.eval.bench import bench_closed_loop
+    from feelwm_jax.bench.closed_loop import bench_closed_loop
 
     # The benchmark's JSON at a tiny size (the loop, its parts and the sharded loop, 4 worlds on 4 devices).
     bench = bench_closed_loop(worlds=(4,), steps=4, reps=1, part_reps=1, preset="tiny", candidates=16,

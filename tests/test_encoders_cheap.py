@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from feelwm_jax import config, encoders
+from feelwm_jax.bench import ranking, synthetic_frames
+from feelwm_jax.bench.encoders import synthetic_routes
 from feelwm_jax.cli import main
-from feelwm_jax.encoders import patch, preprocess, ranking, synthetic_frames
-from feelwm_jax.encoders.benchmark import synthetic_routes
+from feelwm_jax.encoders import patch, preprocess
 
 EVAL_SEEDS, FIT_SEEDS = (0, 1), (100,)
 

@@ -81,11 +81,11 @@ def test_ranking_training_learns_to_pick_the_nearest_candidate():
     test = _toy_groups(200, seed=1)
 
     def hit_rate(p):
-        from feelwm_jax import plan
+        from feelwm_jax import similarity
 
         c = conv.encode(p, jnp.asarray(test[0].reshape(-1, 16, 16, 4)), SMALL).reshape(200, 6, 4, 8)
         g = conv.encode(p, jnp.asarray(test[1]), SMALL)
-        best = np.argmax(np.asarray(jax.vmap(plan.goal_similarity)(c, g)), 1)
+        best = np.argmax(np.asarray(jax.vmap(similarity.goal_similarity)(c, g)), 1)
         return np.mean(test[2][np.arange(200), best] == test[2].min(1))
 
     assert hit_rate(params) > hit_rate(conv.init_params(jax.random.key(0), SMALL)) + 0.2

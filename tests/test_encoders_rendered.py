@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from feelwm_jax import config, encoders
-from feelwm_jax.encoders import ranking, rendered_routes
+from feelwm_jax.bench import ranking, rendered_routes
 
 DRIVE = rendered_routes.DriveConfig(routes=("park",), offsets=(-1.0, 0.0, 1.0), start_s=(0.0, 6.0, 24.0),
                                     seconds=8.0, chunk_seconds=4.0)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from feelwm_jax import features
+from feelwm_jax.data import features
 from feelwm_jax.schema import PROPRIO_CHANNELS
 
 RATE = 100.0  # Hz

@@ -6,14 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from feelwm_jax import encoders, plan
+from feelwm_jax import encoders, plan, similarity
 from feelwm_jax.eval import candidate_fidelity as cf
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
-from feelwm_jax.metrics import ranks, roc_auc, spearman
 from feelwm_jax.schema import PROPRIO_CHANNELS
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import load_route, section
 from feelwm_jax.sim.world import build_world, with_routes
+from feelwm_jax.stats import ranks, roc_auc, spearman
 
 
 def test_spearman_and_ranks():
@@ -53,7 +53,7 @@ def test_ranking_summary_on_toy_rollouts():
 
     def predicted(kind):
         fn = _toy_rollout(kind)
-        return np.stack([np.asarray(plan.goal_score(fn(jax.random.key(i), a).final_tokens, goal))
+        return np.stack([np.asarray(similarity.goal_score(fn(jax.random.key(i), a).final_tokens, goal))
                          for i, a in enumerate(actions)])
 
     known = cf.ranking_summary(predicted("known"), true)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from feelwm_jax import encoders
-from feelwm_jax.eval import goal_signal as gs
+from feelwm_jax.bench import goal_signal as gs
 from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import load_route

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from feelwm_jax import candidates, config, model, plan
+from feelwm_jax import candidates, config, model, plan, planner_model
 
 # Toy world: the pose (x, y, psi) integrates the body-frame pose changes; every patch token is an
 # RBF code of the (x, y) position, so cosine similarity to the goal's tokens peaks at the goal.
@@ -298,23 +298,23 @@ def test_batched_world_model_planner_runs_and_matches_plain(tiny_cfg, tiny_param
     tokens = jax.random.normal(k[0], (b, t, cfg.num_tokens, cfg.token_dim))
     proprio = jax.random.normal(k[1], (b, t, cfg.proprio_window, cfg.proprio_channels))
     past = jnp.zeros((b, t - 1, 4))
-    ctx = jax.vmap(lambda a, p, c: plan.model_context(params, cfg, a, p, c))(tokens, proprio, past)
+    ctx = jax.vmap(lambda a, p, c: planner_model.model_context(params, cfg, a, p, c))(tokens, proprio, past)
     goals = jax.random.normal(k[2], (b, cfg.num_tokens, cfg.token_dim))
     keys = jax.random.split(k[3], b)
-    fast = plan.make_batched_planner(cfg, pcfg, fast=True)(params, ctx, goals, keys, 1.0)
-    plain = plan.make_batched_planner(cfg, pcfg, fast=False)(params, ctx, goals, keys, 1.0)
+    fast = planner_model.make_batched_planner(cfg, pcfg, fast=True)(params, ctx, goals, keys, 1.0)
+    plain = planner_model.make_batched_planner(cfg, pcfg, fast=False)(params, ctx, goals, keys, 1.0)
     assert fast.actions.shape == (b, 8, 4)
     np.testing.assert_allclose(fast.actions, plain.actions, atol=1e-4)
     # Warm start from the shifted previous plans changes the search's starting point.
     warm = jax.vmap(lambda r: plan.shift_plan(r, pcfg, 0.4))(fast.rates)
-    again = plan.make_batched_planner(cfg, pcfg)(params, ctx, goals, keys, 1.0, warm)
+    again = planner_model.make_batched_planner(cfg, pcfg)(params, ctx, goals, keys, 1.0, warm)
     assert again.actions.shape == (b, 8, 4) and not np.allclose(again.actions, fast.actions)
     with pytest.raises(ValueError, match="planner horizon 3 != model horizon 8"):
-        plan.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
+        planner_model.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
 
 
 def test_flop_counts_by_hand(tiny_cfg):
-    from feelwm_jax.benchmarking import candidate_step_flops
+    from feelwm_jax.bench.model import candidate_step_flops
 
     cfg = tiny_cfg.model  # T=4, N=S=4, E=16, D=32, MLP 128, 2 layers
     rows = 16

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from feelwm_jax import model, plan
-from feelwm_jax.torch_reference import TorchFeelWM, cem_plan
+from feelwm_jax import model, plan, planner_model
+from feelwm_jax.bench.torch_reference import TorchFeelWM, cem_plan
 
 torch.set_grad_enabled(False)
 
@@ -57,8 +57,9 @@ def test_cem_plan_matches_jax_plan(tiny_cfg):
     proprio = jax.random.normal(k[1], (t, cfg.proprio_window, cfg.proprio_channels))
     past = 0.1 * jax.random.uniform(k[2], (t - 1, 4))
     goal = jax.random.normal(k[3], (cfg.num_tokens, cfg.token_dim))
-    ctx = plan.model_context(params, cfg, tokens, proprio, past)
-    jax_plan = jax.jit(lambda c: plan.plan(plan.world_model_rollout(params, cfg), c, goal, k[4], 1.0, pcfg))(ctx)
+    ctx = planner_model.model_context(params, cfg, tokens, proprio, past)
+    rollout_fn = planner_model.world_model_rollout(params, cfg)
+    jax_plan = jax.jit(lambda c: plan.plan(rollout_fn, c, goal, k[4], 1.0, pcfg))(ctx)
     rates = cem_plan(ref, ref.rollout, _t(tokens), _t(proprio), _t(past), _t(goal),
                      _t(plan.sampling_noise(k[4], pcfg)), pcfg, 1.0)
     np.testing.assert_allclose(rates.numpy(), jax_plan.rates, atol=1e-4)

@@ -75,7 +75,7 @@ def cmd_config(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from feelwm_jax import benchmarking
+    from feelwm_jax.bench import model as benchmarking
 
     if args.bench == "train-step":
         try:
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_eval(sub)  # `feelwm eval closed-loop`
     register_goal_signal_bench(bsub)  # `feelwm bench goal-signal`
     register_fit_encoder(sub)  # `feelwm fit-encoder`
-    from feelwm_jax.eval.bench import register_bench as register_closed_loop_bench
+    from feelwm_jax.bench.closed_loop import register_bench as register_closed_loop_bench
 
     register_closed_loop_bench(bsub)  # `feelwm bench closed-loop`
     from feelwm_jax.demo import register as register_demo

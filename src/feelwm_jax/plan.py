@@ -25,9 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax import candidates as cand
-from feelwm_jax.config import PLANNER_STEP_DURATIONS_S, ModelConfig
-from feelwm_jax.model import Context, encode_context
+from feelwm_jax.config import PLANNER_STEP_DURATIONS_S
+from feelwm_jax.similarity import GOAL_OBJECTIVES, goal_score
 
 _EPS = 1e-8
 
@@ -107,37 +106,6 @@ class Plan(NamedTuple):
     elite_goal_similarity: jax.Array  # [I, M] their s_goal
     elite_risk: jax.Array  # [I, M] their r_fail (zeros for a goal-only model)
     nan_fraction: jax.Array  # [I] share of candidates whose score was NaN (ranked last)
-
-
-def goal_similarity(final_tokens: jax.Array, goal_tokens: jax.Array) -> jax.Array:
-    """Mean per-patch cosine similarity. final_tokens [K, N, E], goal_tokens [N, E] -> [K]."""
-    dot = jnp.sum(final_tokens * goal_tokens[None], axis=-1)
-    norms = jnp.linalg.norm(final_tokens, axis=-1) * jnp.linalg.norm(goal_tokens, axis=-1)[None]
-    return jnp.mean(dot / jnp.maximum(norms, _EPS), axis=-1)
-
-
-# The goal term. "cosine": the paper's mean per-patch cosine. "neg_l1" / "neg_l2": minus the mean absolute /
-# squared difference of layer-normed tokens (V-JEPA 2-AC uses L1 on layer-normed tokens, DINO-WM MSE).
-# Masking patches that never change is no option here: a patch that is the same for every candidate adds
-# the same value to each, which the standardization across the pool removes exactly.
-GOAL_OBJECTIVES = ("cosine", "neg_l1", "neg_l2")
-
-
-def _layer_norm(x: jax.Array) -> jax.Array:
-    mu = jnp.mean(x, axis=-1, keepdims=True)
-    return (x - mu) / jnp.sqrt(jnp.var(x, axis=-1, keepdims=True) + 1e-6)
-
-
-def goal_score(final_tokens: jax.Array, goal_tokens: jax.Array, objective: str = "cosine") -> jax.Array:
-    """s_goal per candidate (higher is closer): final_tokens [K, N, E], goal_tokens [N, E] -> [K]."""
-    if objective == "cosine":
-        return goal_similarity(final_tokens, goal_tokens)
-    diff = _layer_norm(final_tokens) - _layer_norm(goal_tokens)[None]
-    if objective == "neg_l1":
-        return -jnp.mean(jnp.abs(diff), axis=(-2, -1))
-    if objective == "neg_l2":
-        return -jnp.mean(diff * diff, axis=(-2, -1))
-    raise ValueError(f"goal objective must be one of {GOAL_OBJECTIVES}, got {objective!r}")
 
 
 def standardize(x: jax.Array, std_floor: float = 0.0) -> jax.Array:
@@ -295,49 +263,3 @@ def plan(
     out = plan_batch(jax.vmap(rollout_fn), jax.tree.map(one, model_ctx), goal_tokens[None], key[None], lambda_fail,
                      cfg, None if init_mean is None else init_mean[None])
     return jax.tree.map(lambda x: x[0], out)
-
-
-# ----------------------------------------------------------------------------------------------
-# The world model as a rollout_fn
-
-
-class ModelContext(NamedTuple):
-    """What one robot's planner needs from the world model: encoded context and past actions."""
-
-    context: Context  # tokens [T, N, E], cond [T, Pe] | None
-    past_actions: jax.Array  # [T-1, 4] between the context frames
-
-
-def model_context(params, cfg: ModelConfig, tokens, proprio, past_actions) -> ModelContext:
-    """Encode the context once per replan: tokens [T, N, E], proprio [T, W, C] | None, past [T-1, 4]."""
-    return ModelContext(encode_context(params, cfg, tokens, proprio), past_actions)
-
-
-def world_model_rollout(params, cfg: ModelConfig, fast: bool = True) -> Callable[[ModelContext, jax.Array], Rollout]:
-    """The Feel-WM rollout as a planner ``rollout_fn`` (exact shared-prefix path when ``fast``)."""
-    fn = cand.rollout_candidates if fast else cand.rollout_candidates_plain
-
-    def rollout_fn(ctx: ModelContext, actions: jax.Array) -> Rollout:
-        out = fn(params, cfg, ctx.context, ctx.past_actions, actions)
-        risk = None if out.risk_logit is None else jax.nn.sigmoid(out.risk_logit)
-        return Rollout(out.tokens[:, -1], risk)
-
-    return rollout_fn
-
-
-def check_planner_matches_model(pcfg: PlannerConfig, mcfg: ModelConfig) -> None:
-    if pcfg.horizon != mcfg.horizon:
-        raise ValueError(f"planner horizon {pcfg.horizon} != model horizon {mcfg.horizon}")
-
-
-def make_batched_planner(model_cfg: ModelConfig, cfg: PlannerConfig, fast: bool = True) -> Callable:
-    """Jitted ``planner(params, model_ctx [B...], goal_tokens [B, N, E], keys [B], lambda_fail,
-    init_mean=None | [B, H, 3]) -> Plan [B...]``: one CEM per robot, all robots in one compiled
-    program; ``lambda_fail`` is a runtime scalar; ``init_mean`` warm-starts (see ``shift_plan``)."""
-    check_planner_matches_model(cfg, model_cfg)
-
-    def planner(params, ctx, goal, keys, lambda_fail, init_mean=None):
-        rollout_fn = jax.vmap(world_model_rollout(params, model_cfg, fast))
-        return plan_batch(rollout_fn, ctx, goal, keys, lambda_fail, cfg, init_mean)
-
-    return jax.jit(planner)

@@ -24,7 +24,7 @@ from feelwm_jax import checkpoint, model, parallel
 from feelwm_jax.batch import Batch, check_batch
 from feelwm_jax.config import Config, TrainConfig
 from feelwm_jax.losses import pos_weight_from_frequency, total_loss
-from feelwm_jax.metrics import roc_auc
+from feelwm_jax.stats import roc_auc
 
 
 class TrainState(NamedTuple):

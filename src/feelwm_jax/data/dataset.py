@@ -72,7 +72,8 @@ class EpisodeArrays:
 def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min_frames: int,
                     val_fraction: float, split_seed: int, encode_batch: int,
                     hazard: tuple[str, float] | None = None) -> EpisodeArrays:
-    from feelwm_jax import encoders, features
+    from feelwm_jax import encoders
+    from feelwm_jax.data import features
     from feelwm_jax.data.mcap_io import EpisodeError, read_episode
     from feelwm_jax.schema import PROPRIO_CHANNELS
 
@@ -168,7 +169,8 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     ``hazard=(target name, threshold)``: for real logs without failure events, a frame whose raw target
     channel (e.g. roughness) exceeds the threshold is labelled like a failure (unsafe within
     ``label_interval`` before it), in addition to any recorded failures."""
-    from feelwm_jax import encoders, features
+    from feelwm_jax import encoders
+    from feelwm_jax.data import features
     from feelwm_jax.data.mcap_io import EpisodeError
     from feelwm_jax.schema import PROPRIO_CHANNELS
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from feelwm_jax.config import Config
 from feelwm_jax.data.sampler import DatasetSource
-from feelwm_jax.synthetic import SyntheticSource
+from feelwm_jax.data.synthetic import SyntheticSource
 
 
 def open_source(cfg: Config, dataset: str | Path | None = None):

@@ -133,7 +133,7 @@ def cmd_encode(args) -> int:
 
 
 def cmd_bench_encoders(args) -> int:
-    from feelwm_jax.encoders.benchmark import bench_encoders
+    from feelwm_jax.bench.encoders import bench_encoders
 
     result = bench_encoders(dino_archs=args.dino, dino_sizes=args.dino_sizes, dino_batch=args.dino_batch,
                             patch_batches=args.patch_batches, iters=args.iters, ranking_routes=args.ranking_routes,

@@ -16,7 +16,7 @@ convolutions with GELU, and a last 3 x 3 stride-2 convolution to ``dim`` channel
 Training (``fit``): listwise ranking. A group is one goal view and A candidate views with known
 distances d_a from their camera positions to the goal's; the target distribution is
 softmax(-(d_a - min d) / distance_temperature_m) and the model's is softmax(s_a / score_temperature) with s_a
-the planner's goal similarity (``plan.goal_score``); the loss is their cross-entropy. The groups come from
+the planner's goal similarity (``similarity.goal_score``); the loss is their cross-entropy. The groups come from
 rendered views on other terrain seeds than the one the encoder is judged on (``eval.goal_signal``).
 
 Shapes: B frames, S x S pixels, C = 4 channels (RGB-D), N = grid^2 tokens, E = dim, A candidates.
@@ -154,12 +154,12 @@ def load(path: str | Path) -> tuple[dict, ConvConfig, dict]:
 def ranking_loss(params, cfg: ConvConfig, fit: FitConfig, candidates, goals, distances) -> jax.Array:
     """Listwise cross-entropy (module docstring). candidates [b, A, S, S, 4], goals [b, S, S, 4],
     distances [b, A] metres."""
-    from feelwm_jax import plan
+    from feelwm_jax import similarity
 
     b, a = candidates.shape[:2]
     cand = encode(params, candidates.reshape(b * a, *candidates.shape[2:]), cfg).reshape(b, a, cfg.num_tokens, cfg.dim)
     goal = encode(params, goals, cfg)
-    sims = jax.vmap(plan.goal_similarity)(cand, goal)  # [b, A]
+    sims = jax.vmap(similarity.goal_similarity)(cand, goal)  # [b, A]
     target = jax.nn.softmax(-(distances - distances.min(1, keepdims=True)) / fit.distance_temperature_m, axis=1)
     return -jnp.mean(jnp.sum(target * jax.nn.log_softmax(sims / fit.score_temperature, axis=1), axis=1))
 

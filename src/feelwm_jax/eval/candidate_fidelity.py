@@ -35,15 +35,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax import planner_model, similarity
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, LoopState, Method, endpoint_views, pose3
 from feelwm_jax.eval.episodes import start_poses
-from feelwm_jax.metrics import roc_auc, spearman
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv, State
 from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.views import ViewRenderer
 from feelwm_jax.sim.world import build_world, with_routes
+from feelwm_jax.stats import roc_auc, spearman
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ class _Route:
         """True endpoint similarity [n, K] of candidates ``actions`` [n, K, H, 4] (views only, no physics)."""
         goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
         views = endpoint_views(self.views, self.encoder, pose3(ls.env.obs["pose"]), actions)
-        return jax.vmap(lambda f, g: plan_mod.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
+        return jax.vmap(lambda f, g: similarity.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
 
     def _truth(self, ls: LoopState, actions, rates):
         """Every world's candidates [n, K]: true endpoint similarity, physics failure, and how far the physics
@@ -200,9 +201,9 @@ class _Route:
 def _predictor(loop: ClosedLoop, mcfg, pcfg):
     def predict(params, ls: LoopState, actions):
         ctx = loop.model_contexts(params, mcfg, ls)
-        out = jax.vmap(plan_mod.world_model_rollout(params, mcfg))(ctx, actions)
+        out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
         goal = loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
-        sim = jax.vmap(lambda f, g: plan_mod.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
+        sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
         risk = None if out.risk is None else jnp.mean(out.risk, -1)
         return sim, risk
 

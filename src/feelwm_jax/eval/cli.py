@@ -34,7 +34,7 @@ def cmd_eval_closed_loop(args) -> int:
         if models:
             encoder, stats = shared_encoder(models)
         else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
-            from feelwm_jax.encoders.benchmark import PRESET_SIZES
+            from feelwm_jax.bench.encoders import PRESET_SIZES
             from feelwm_jax.schema import PROPRIO_CHANNELS
 
             grid, dim = PRESET_SIZES["cpu"]
@@ -190,7 +190,7 @@ def cmd_eval_open_loop(args) -> int:
 
 def cmd_bench_goal_signal(args) -> int:
     from feelwm_jax import plan
-    from feelwm_jax.eval.goal_signal import GoalSignalConfig, bench_goal_signal
+    from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal
     from feelwm_jax.sim.env import EnvConfig
 
     cfg = GoalSignalConfig.from_planner(plan.PlannerConfig(), point_spacing_m=args.point_spacing,
@@ -209,8 +209,8 @@ def cmd_bench_goal_signal(args) -> int:
 
 
 def cmd_fit_encoder(args) -> int:
+    from feelwm_jax.bench.goal_signal import train_conv_encoder
     from feelwm_jax.encoders import conv
-    from feelwm_jax.eval.goal_signal import train_conv_encoder
 
     if args.steps < 1 or args.repeats < 1 or not args.seeds:
         print("error: --steps and --repeats must be >= 1 and --seeds non-empty", file=sys.stderr)

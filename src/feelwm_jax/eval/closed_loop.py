@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from feelwm_jax import parallel
+from feelwm_jax import parallel, planner_model
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import ModelConfig
 from feelwm_jax.encoders import preprocess
@@ -185,8 +185,9 @@ class ClosedLoop:
         self.n_goals = jnp.asarray(n_goals, jnp.int32)
         self.prop_mean = jnp.asarray(proprio_stats[0], jnp.float32)
         self.prop_std = jnp.asarray(proprio_stats[1], jnp.float32)
-        self.planners = tuple(plan_mod.make_batched_planner(m.model_cfg, planner_cfg) if m.kind == "model" else None
-                              for m in methods)
+        self.planners = tuple(
+            planner_model.make_batched_planner(m.model_cfg, planner_cfg) if m.kind == "model" else None
+            for m in methods)
         self.video_worlds = tuple(int(w) for w in video_worlds)
         self._rc = self.env.render_context(benv.num_worlds)
         # The oracle renders every oracle world's candidates in one call (Warp fixes the world count).
@@ -229,12 +230,12 @@ class ClosedLoop:
                          jnp.zeros(b, jnp.int32), jnp.zeros((), jnp.int32), key)
 
     def model_contexts(self, params, mcfg: ModelConfig, ls: LoopState, sl: slice = slice(None)):
-        """The planner's encoded context (``plan.ModelContext`` [n...]) of worlds ``sl`` for one model."""
+        """The planner's encoded context (``planner_model.ModelContext`` [n...]) of worlds ``sl`` for one model."""
         poses = ls.poses[sl]
         past = pose_change(poses[:, :-1], poses[:, 1:], xp=jnp)
         past = jnp.concatenate([past, jnp.full(past.shape[:-1] + (1,), self.env.cfg.control_dt)], -1)
         proprio = ls.proprio[sl] if mcfg.proprio_input else None
-        return jax.vmap(lambda t, p, a: plan_mod.model_context(params, mcfg, t, p, a),
+        return jax.vmap(lambda t, p, a: planner_model.model_context(params, mcfg, t, p, a),
                         in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
 
     def _replan_method(self, i: int, params, ls: LoopState, key, warm):

@@ -9,7 +9,7 @@
   taken from another sample of the batch: a model that uses its actions gets clearly worse;
 * the failure-risk AUC of its rollout.
 
-``synthetic_fidelity`` trains one variant on the synthetic source (``feelwm_jax.synthetic``: tokens that
+``synthetic_fidelity`` trains one variant on the synthetic source (``feelwm_jax.data.synthetic``: tokens that
 depend only on the actions, failures and physical targets visible only through proprioception) and measures it
 so, with the physical future of the same rollouts (``eval.physical``).
 ``dataset_fidelity`` does it for a checkpoint on a dataset's validation split. The candidate-ranking half
@@ -27,9 +27,9 @@ import numpy as np
 
 from feelwm_jax import config, train
 from feelwm_jax.batch import Batch
+from feelwm_jax.data.synthetic import SyntheticSource
 from feelwm_jax.losses import pos_weight_from_frequency, visual_terms
-from feelwm_jax.metrics import roc_auc
-from feelwm_jax.synthetic import SyntheticSource
+from feelwm_jax.stats import roc_auc
 
 
 @jax.jit

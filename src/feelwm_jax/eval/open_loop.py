@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax import planner_model
 from feelwm_jax.geometry import integrate_pose_changes, pose_change
 
 CAMERA_HZ = 10.0  # frames per second of the datasets (the control rate of the recorded driving)
@@ -189,10 +190,10 @@ def baseline_actions(kind: str, inputs: QueryInputs, pcfg: plan_mod.PlannerConfi
 def model_actions(params, model_cfg, inputs: QueryInputs, pcfg: plan_mod.PlannerConfig, lambda_fail: float,
                   seed: int = 0, chunk: int = 25) -> np.ndarray:
     """[Q, H, 4]: the CEM plan of each query (key ``seed`` + query index, the same for every model)."""
-    planner = plan_mod.make_batched_planner(model_cfg, pcfg)
+    planner = planner_model.make_batched_planner(model_cfg, pcfg)
     use_proprio = model_cfg.proprio_input
-    encode = jax.jit(jax.vmap(lambda t, p, a: plan_mod.model_context(params, model_cfg, t, p if use_proprio else None,
-                                                                     a)))
+    encode = jax.jit(jax.vmap(
+        lambda t, p, a: planner_model.model_context(params, model_cfg, t, p if use_proprio else None, a)))
     n = len(inputs.truth)
     out = []
     for s in range(0, n, chunk):
@@ -217,7 +218,7 @@ def evaluate_open_loop(models: dict, dataset, queries: dict, out, pcfg: plan_mod
         if m.model_cfg.context_frames != queries["context_frames"]:
             raise ValueError(f"{name} takes {m.model_cfg.context_frames} context frames, the queries "
                              f"{queries['context_frames']}")
-        plan_mod.check_planner_matches_model(pcfg, m.model_cfg)
+        planner_model.check_planner_matches_model(pcfg, m.model_cfg)
     inputs = query_inputs(dataset, queries)
     result = {"dataset": str(dataset), "queries": len(inputs.truth), "horizon_s": queries["horizon_s"],
               "step_durations_s": list(pcfg.step_durations_s), "lambda_fail": lambda_fail,

@@ -27,7 +27,7 @@ import numpy as np
 
 from feelwm_jax import config, train
 from feelwm_jax.batch import Batch
-from feelwm_jax.metrics import r2_score, roc_auc
+from feelwm_jax.stats import r2_score, roc_auc
 
 MIN_SAMPLES = 8  # fewer real steps at a lead time than this: no R^2 / AUC there
 

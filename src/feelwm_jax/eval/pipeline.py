@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from feelwm_jax import checkpoint, train
+from feelwm_jax import checkpoint, planner_model, train
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import Config, build_config, config_diff
 from feelwm_jax.data.dataset import load_manifest, model_shape
@@ -170,5 +170,5 @@ def load_variants(runs: dict[str, Path]) -> dict[str, LoadedModel]:
 
 def planner_for(model_cfg, candidates: int, iterations: int) -> plan_mod.PlannerConfig:
     pcfg = dataclasses.replace(plan_mod.PlannerConfig(), num_candidates=candidates, iterations=iterations)
-    plan_mod.check_planner_matches_model(pcfg, model_cfg)
+    planner_model.check_planner_matches_model(pcfg, model_cfg)
     return pcfg

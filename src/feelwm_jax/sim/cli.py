@@ -36,7 +36,7 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bench_sim(args) -> int:
-    from feelwm_jax.sim.bench import bench_sim
+    from feelwm_jax.bench.sim import bench_sim
 
     result = bench_sim(tuple(args.worlds), control_steps=args.control_steps, reps=args.reps, impl=args.impl,
                        with_c=not args.no_c)

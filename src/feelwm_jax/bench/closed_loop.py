@@ -82,7 +82,7 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
     import jax.numpy as jnp
 
     from feelwm_jax import parallel, plan
-    from feelwm_jax.benchmarking import progress
+    from feelwm_jax.bench.timing import progress
     from feelwm_jax.encoders import preprocess
 
     t_start = time.perf_counter()
@@ -195,7 +195,7 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
     (its setup and compile times as they were, its timed work scaled by the world ratio), exceeds it.
     """
     from feelwm_jax import parallel, plan
-    from feelwm_jax.benchmarking import machine, progress
+    from feelwm_jax.bench.timing import machine, progress
     from feelwm_jax.config import get_preset
     from feelwm_jax.eval.closed_loop import LoopConfig
     from feelwm_jax.sim.env import EnvConfig

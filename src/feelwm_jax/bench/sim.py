@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax.benchmarking import machine, progress
+from feelwm_jax.bench.timing import machine, progress
 
 
 def _peak_rss_gb() -> float:

@@ -1,4 +1,5 @@
-"""Benchmark helpers: machine description, compile vs steady-state timing, model FLOPs, matmul peak.
+"""The model's benchmarks: train-step and planner throughput (MFU against the in-process matmul peak), and
+the FLOPs of one candidate step they count.
 
 Every benchmark reports compile time and steady-state time separately, and a ratio against a
 baseline measured in the same process (here: a dense matmul of similar size, for MFU).
@@ -7,39 +8,16 @@ baseline measured in the same process (here: a dense matmul of similar size, for
 from __future__ import annotations
 
 import dataclasses
-import os
-import platform
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import model, parallel, plan, planner_model, train
+from feelwm_jax.bench.timing import machine, matmul_peak_gflops, progress, time_compiled
 from feelwm_jax.config import ModelConfig, get_preset
-
-
-def progress(msg: str) -> None:
-    """Progress on stderr, so that stdout stays one JSON object."""
-    print(f"[bench] {msg}", file=sys.stderr, flush=True)
-
-
-def machine() -> dict:
-    dev = jax.devices()[0]
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    return {
-        "backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", str(dev)),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-    }
+from feelwm_jax.data.synthetic import SyntheticSource
 
 
 def candidate_step_flops(cfg: ModelConfig, fast: bool = False) -> float:
@@ -72,43 +50,6 @@ def candidate_step_flops(cfg: ModelConfig, fast: bool = False) -> float:
     return total / cfg.horizon
 
 
-def matmul_peak_gflops(m: int = 2048, k: int = 512, n: int = 512, iters: int = 20) -> float:
-    """Dense fp32 matmul throughput measured now, in this process: the MFU baseline."""
-    a = jnp.ones((m, k), jnp.float32)
-    b = jnp.ones((k, n), jnp.float32)
-    f = jax.jit(lambda a, b: a @ b)
-    f(a, b).block_until_ready()
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        out = f(a, b)
-    out.block_until_ready()
-    return 2.0 * m * k * n * iters / (time.perf_counter() - t0) / 1e9
-
-
-def time_compiled(fn, args: tuple, iters: int, donate_first: bool = False) -> dict:
-    """Compile ``fn`` (a jitted function) ahead of time, then time ``iters`` steady-state calls.
-
-    With ``donate_first`` the first argument is threaded through (fn returns (arg0, out)).
-    """
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    args = list(args)
-    result = compiled(*args)  # warm-up run
-    if donate_first:
-        args[0] = result[0]
-    jax.block_until_ready(result)
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        result = compiled(*args)
-        jax.block_until_ready(result)
-        times.append(time.perf_counter() - t0)
-        if donate_first:
-            args[0] = result[0]
-    return {"compile_s": compile_s, "step_s_median": float(np.median(times)), "step_s_all": times}
-
-
 def bench_train_step(presets: list[str], batch_size: int | None = None, steps: int = 5,
                      devices: int | None = None) -> dict:
     """compile_s and steady-state samples/s of ``train_step`` per preset, with an MFU estimate.
@@ -117,8 +58,6 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
     with a mesh; the same global batch), in the same process, with the scaling efficiency
     (samples/s at N) / (N x samples/s at 1). MFU stays against one device's matmul peak.
     """
-    from feelwm_jax import parallel, train
-    from feelwm_jax.synthetic import SyntheticSource
 
     peak = matmul_peak_gflops()
     mesh = None if devices is None or devices == 1 else parallel.make_mesh(devices, parallel.DATA)
@@ -171,7 +110,6 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
 
 def _planner_inputs(cfg: ModelConfig, envs: int, seed: int = 0):
     """Random weights (FiLM made non-identity so candidates differ) and random robot contexts."""
-    from feelwm_jax import model, plan
 
     params = model.init_params(jax.random.key(seed), cfg)
     film_w = params["film"]["fc2"]["w"]
@@ -183,15 +121,14 @@ def _planner_inputs(cfg: ModelConfig, envs: int, seed: int = 0):
     past = 0.1 * jax.random.uniform(k[2], (envs, t - 1, 4))
     goals = jax.random.normal(k[3], (envs, cfg.num_tokens, cfg.token_dim))
     keys = jax.random.split(k[4], envs)
-    ctx = jax.jit(jax.vmap(lambda a, b, c: plan.model_context(params, cfg, a, b, c)))(tokens, proprio, past)
+    ctx = jax.jit(jax.vmap(lambda a, b, c: planner_model.model_context(params, cfg, a, b, c)))(tokens, proprio, past)
     return params, ctx, goals, keys, (tokens, proprio, past)
 
 
 def _time_planner(cfg: ModelConfig, pcfg, envs: int, reps: int, fast: bool = True) -> dict:
-    from feelwm_jax import plan
 
     params, ctx, goals, keys, _ = _planner_inputs(cfg, envs)
-    planner = plan.make_batched_planner(cfg, pcfg, fast=fast)
+    planner = planner_model.make_batched_planner(cfg, pcfg, fast=fast)
     timing = time_compiled(planner, (params, ctx, goals, keys, jnp.float32(1.0)), reps)
     cand_steps = envs * pcfg.num_candidates * pcfg.iterations * pcfg.horizon
     return {
@@ -208,8 +145,7 @@ def _torch_replans(cfg: ModelConfig, pcfg, inputs, reps: int, jax_plan, compile_
     as the PyTorch codebases plan)."""
     import torch
 
-    from feelwm_jax import plan
-    from feelwm_jax.torch_reference import TorchFeelWM, cem_plan
+    from feelwm_jax.bench.torch_reference import TorchFeelWM, cem_plan
 
     torch.set_grad_enabled(False)
     params, _, goals, keys, (tokens, proprio, past) = inputs
@@ -256,15 +192,14 @@ def bench_planner(
     same plan (``torch_plan_max_abs_diff``) before its time counts. Scaling entries whose estimated
     run time exceeds ``scaling_budget_s`` are listed as skipped, with the estimate.
     """
-    from feelwm_jax import plan
 
     cfg = get_preset(preset).model.with_variant("full")
     pcfg = plan.PlannerConfig(num_candidates=candidates, iterations=iterations)
     peak = matmul_peak_gflops()
     inputs = _planner_inputs(cfg, envs)
     params, ctx, goals, keys, _ = inputs
-    fast = plan.make_batched_planner(cfg, pcfg, fast=True)
-    plain = plan.make_batched_planner(cfg, pcfg, fast=False)
+    fast = planner_model.make_batched_planner(cfg, pcfg, fast=True)
+    plain = planner_model.make_batched_planner(cfg, pcfg, fast=False)
     args = (params, ctx, goals, keys, jnp.float32(1.0))
     progress(f"{preset}: compiling and timing the compiled CEM ({candidates} x {iterations}, {envs} envs)")
     t_fast = time_compiled(fast, args, reps)

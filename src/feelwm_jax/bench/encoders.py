@@ -18,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import encoders
-from feelwm_jax.benchmarking import machine, matmul_peak_gflops, progress, time_compiled
-from feelwm_jax.encoders import dinov2, patch, preprocess, ranking, synthetic_frames
+from feelwm_jax.bench import ranking, synthetic_frames
+from feelwm_jax.bench.timing import machine, matmul_peak_gflops, progress, time_compiled
+from feelwm_jax.encoders import dinov2, patch, preprocess
 
 # Token grid x width of the world-model presets the cheap encoders feed (config.cpu / config.tiny).
 PRESET_SIZES = {"cpu": (4, 64), "tiny": (2, 16)}
@@ -157,7 +158,7 @@ def rendered_ranking(cfg=None) -> dict:
     """The same comparison on simulator frames (``rendered_routes``), leave-one-route-out: the fitted
     kinds are fitted on the other routes' frames (every 2nd frame) and evaluated on this route's
     segments. Near frames must come from another drive than the goal (``ranking`` groups)."""
-    from feelwm_jax.encoders import rendered_routes
+    from feelwm_jax.bench import rendered_routes
 
     cfg = cfg or rendered_routes.DriveConfig(routes=("forest", "hill", "park"), seconds=22.0)
     t0 = time.perf_counter()

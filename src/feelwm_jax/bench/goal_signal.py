@@ -10,7 +10,7 @@ similarity prefers the candidate that ends nearest the goal. This measures that 
   ``arc_speed``, yaw rates evenly spaced over +-``yaw_rate_max``, for ``arc_seconds``: by default the
   planner's prior speed, its yaw-rate limit and its 3.4 s horizon) are scored against the goal image,
   the view on the line ``d`` metres further along it (facing the point ``goal_lookahead_m`` beyond, as
-  the reference follower that records goal images faces its pursuit point), with ``plan.goal_score``.
+  the reference follower that records goal images faces its pursuit point), with ``similarity.goal_score``.
   Per goal distance d: ``within_one`` (the best-scored arc is within one arc of the arc whose end is
   nearest the goal), ``regret_m`` (the chosen end's distance to the goal minus the nearest end's) and the
   same for a uniformly random choice (``chance_*``).
@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax import similarity
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
 
@@ -228,9 +229,9 @@ def encode_views(encoder, rgb, depth, batch: int = 256) -> np.ndarray:
 
 @functools.cache
 def _scorer(objective: str):
-    """Jitted ``plan.goal_score`` over a leading axis of (candidates [..., A, N, E], goal [..., N, E]) pairs,
+    """Jitted ``similarity.goal_score`` over a leading axis of (candidates [..., A, N, E], goal [..., N, E]) pairs,
     one per objective (built once, shared by every measurement)."""
-    return jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+    return jax.jit(jax.vmap(lambda t, g: similarity.goal_score(t, g, objective)))
 
 
 def _best(sims: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -455,7 +456,7 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
     import tempfile
 
     from feelwm_jax import encoders
-    from feelwm_jax.benchmarking import machine
+    from feelwm_jax.bench.timing import machine
     from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
     from feelwm_jax.sim.routes import as_route
     from feelwm_jax.sim.views import ViewRenderer
