@@ -10,7 +10,7 @@ alone on the same batch; loop_vs_physics_only = loop env-steps/s / the physics s
 
 import sys
 
-from feelwm_jax.bench.closed_loop import main
+from feelwm_jax.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main(["bench", "closed-loop", *sys.argv[1:]]))

@@ -23,9 +23,10 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
+    from feelwm_jax.cli import UserError
+    from feelwm_jax.cli.eval import add_protocol_args, routes_for, worlds_mesh
     from feelwm_jax.config import PRESETS
     from feelwm_jax.eval import pipeline
-    from feelwm_jax.eval.cli import add_protocol_args, routes_for, worlds_mesh
     from feelwm_jax.eval.closed_loop import LoopConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -41,7 +42,12 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.train_steps < 1:
         print("error: --episodes and --train-steps must be >= 1", file=sys.stderr)
         return 2
-    mesh = worlds_mesh(args)  # first: --distributed initializes JAX's multi-process runtime
+    try:
+        mesh = worlds_mesh(args)  # first: --distributed initializes JAX's multi-process runtime
+        routes = routes_for(args.routes, args.until_goal)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     runs = pipeline.train_variants(args.dataset, args.runs, args.preset, args.train_steps, args.batch_size,
                                    args.seed)
@@ -58,7 +64,6 @@ def main(argv=None) -> int:
              f"planner: {args.candidates} candidates x {args.iterations} CEM iterations, replanning every "
              f"{args.replan_every} control steps (paper: 64 x 2, every 4)"]
     loop = LoopConfig(replan_every=args.replan_every, goal_radius=args.goal_radius)
-    routes = routes_for(args.routes, args.until_goal)
     results = pipeline.evaluate_routes(methods, params, encoder, stats, routes, args.episodes, args.out, pcfg,
                                        loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                                        goals_dir=args.goals_dir, title="Closed-loop navigation (Table 2)",

@@ -127,7 +127,8 @@ def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
 def test_train_model_overrides_reach_the_config():
     import argparse
 
-    from feelwm_jax.cli import build_config
+    from feelwm_jax.cli import UserError
+    from feelwm_jax.cli.train import build_config
 
     ns = argparse.Namespace(preset="tiny", variant="full", batch_size=None, seed=None,
                             model=["residual_tokens=false", "head_coupling=joint", "depth=3"],
@@ -139,9 +140,9 @@ def test_train_model_overrides_reach_the_config():
     assert (cfg.train.grad_clip_scope, cfg.train.learning_rate) == ("module", 1e-3)
     assert cfg.train.step_schedules_s == (config.PLANNER_STEP_DURATIONS_S,)
     for bad in (["residual_tokens=maybe"], ["nope=1"], ["depth"], ["proprio_conv=1"], ["head_coupling=mixed"]):
-        with pytest.raises(SystemExit, match="error: --model"):
+        with pytest.raises(UserError, match="^--model"):
             build_config(argparse.Namespace(**{**vars(ns), "model": bad}))
-    with pytest.raises(SystemExit, match="error: --train-config"):
+    with pytest.raises(UserError, match="^--train-config"):
         build_config(argparse.Namespace(**{**vars(ns), "train_config": ["grad_clip_scope=sometimes"]}))
-    with pytest.raises(SystemExit, match="JSON list"):
+    with pytest.raises(UserError, match="JSON list"):
         build_config(argparse.Namespace(**{**vars(ns), "train_config": ["step_schedules_s=0.1,0.5"]}))

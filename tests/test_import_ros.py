@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from feelwm_jax.cli import build_config
 from feelwm_jax.cli import main as feelwm
+from feelwm_jax.cli.train import build_config
 from feelwm_jax.data import resample as rs
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from feelwm_jax import __version__, model
 from feelwm_jax.config import Config, ModelConfig, config_diff
 
 FORMAT_VERSION = 1
@@ -80,7 +81,6 @@ def unflatten(template, flat: dict[str, np.ndarray], source: str = "checkpoint")
 def _versions() -> dict[str, str]:
     import optax
 
-    from feelwm_jax import __version__
 
     return {"feelwm_jax": __version__, "jax": jax.__version__, "optax": optax.__version__}
 
@@ -216,7 +216,6 @@ def load_checkpoint(path: str | Path, config: Config, template_state) -> tuple[A
 
 def load_params(path: str | Path, model_config: ModelConfig | None = None) -> tuple[dict, ModelConfig]:
     """Model parameters only (for planning and evaluation). Checks ``model_config`` when given."""
-    from feelwm_jax import model
 
     path = Path(path)
     stored = load_config(path).model

@@ -21,14 +21,19 @@ loop env-steps/s / physics-only env-steps/s. env-steps = worlds x control steps.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
-import sys
 import time
 
 import numpy as np
+
+from feelwm_jax import encoders, model, parallel, plan
+from feelwm_jax.bench.timing import machine, progress
+from feelwm_jax.config import get_preset
+from feelwm_jax.encoders import preprocess
+from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
+from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 PARTS = ("physics", "rendering", "encoding", "planning")
 
@@ -36,7 +41,6 @@ PARTS = ("physics", "rendering", "encoding", "planning")
 def bench_encoder(mcfg):
     """The encoder the closed loop uses on a CPU (``encoders.DEFAULT_CPU``), or ``patch_dct`` at the preset's
     size when the shipped weights' 4 x 4 x 64 tokens do not fit it."""
-    from feelwm_jax import encoders
 
     enc = encoders.load(encoders.DEFAULT_CPU)
     if (enc.spec.tokens_per_frame, enc.spec.token_dim) != (mcfg.num_tokens, mcfg.token_dim):
@@ -49,11 +53,6 @@ def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: st
     import jax
     import jax.numpy as jnp
 
-    from feelwm_jax import model, plan
-    from feelwm_jax.config import get_preset
-    from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
-    from feelwm_jax.schema import PROPRIO_CHANNELS
-    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
     c = len(PROPRIO_CHANNELS)
     mcfg = dataclasses.replace(get_preset(preset).model, proprio_channels=c)
@@ -81,9 +80,6 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
     import jax
     import jax.numpy as jnp
 
-    from feelwm_jax import parallel, plan
-    from feelwm_jax.bench.timing import progress
-    from feelwm_jax.encoders import preprocess
 
     t_start = time.perf_counter()
     progress(f"[closed-loop] {worlds} worlds: building the env, encoder and loop (first frame rendered)")
@@ -194,11 +190,6 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
     ``budget_s``: skip a world count whose run time, estimated from the largest smaller one measured
     (its setup and compile times as they were, its timed work scaled by the world ratio), exceeds it.
     """
-    from feelwm_jax import parallel, plan
-    from feelwm_jax.bench.timing import machine, progress
-    from feelwm_jax.config import get_preset
-    from feelwm_jax.eval.closed_loop import LoopConfig
-    from feelwm_jax.sim.env import EnvConfig
 
     if steps < 1 or reps < 1 or part_reps < 1:
         raise ValueError("steps, reps and part_reps must be positive")
@@ -241,44 +232,3 @@ def bench_closed_loop(worlds=(1, 16, 64), steps: int = 8, reps: int = 2, part_re
                   "run / steps); other = loop - parts, as measured (may be slightly negative); baseline = the "
                   "physics part alone"),
     }
-
-
-def cmd_bench_closed_loop(args) -> int:
-    try:
-        result = bench_closed_loop(tuple(args.worlds), steps=args.steps, reps=args.reps, part_reps=args.part_reps,
-                                   preset=args.preset, candidates=args.candidates, iterations=args.iterations,
-                                   budget_s=args.budget_s, devices=args.devices)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps(result, indent=None if args.json else 2))
-    return 0
-
-
-def register_bench(bench_sub) -> None:
-    """``feelwm bench closed-loop``."""
-    from feelwm_jax.config import PRESETS
-
-    b = bench_sub.add_parser("closed-loop", help="closed-loop env-steps/s and its physics/render/encode/plan shares")
-    b.add_argument("--worlds", type=int, nargs="+", default=[1, 16, 64])
-    b.add_argument("--steps", type=int, default=8, help="control steps per timed run (replan every 4)")
-    b.add_argument("--reps", type=int, default=2, help="timed runs of the whole loop (median)")
-    b.add_argument("--part-reps", type=int, default=3, help="timed calls of each part alone (median)")
-    b.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    b.add_argument("--candidates", type=int, default=16)
-    b.add_argument("--iterations", type=int, default=1)
-    b.add_argument("--budget-s", type=float, default=None,
-                   help="skip a world count estimated (from the smaller one) to take longer than this")
-    b.add_argument("--devices", type=int, default=None, help="also time the loop with its worlds split over N "
-                   "devices (on CPU: XLA_FLAGS=--xla_force_host_platform_device_count=N)")
-    b.add_argument("--json", action="store_true", help="one-line JSON")
-    b.set_defaults(func=cmd_bench_closed_loop)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (benchmarks/closed_loop.py): the same flags as ``feelwm bench closed-loop``."""
-    parser = argparse.ArgumentParser(prog="feelwm bench")
-    sub = parser.add_subparsers(dest="bench", required=True)
-    register_bench(sub)
-    args = parser.parse_args(["closed-loop", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import encoders
-from feelwm_jax.bench import ranking, synthetic_frames
+from feelwm_jax.bench import ranking, rendered_routes, synthetic_frames
 from feelwm_jax.bench.timing import machine, matmul_peak_gflops, progress, time_compiled
 from feelwm_jax.encoders import dinov2, patch, preprocess
 
@@ -158,7 +158,6 @@ def rendered_ranking(cfg=None) -> dict:
     """The same comparison on simulator frames (``rendered_routes``), leave-one-route-out: the fitted
     kinds are fitted on the other routes' frames (every 2nd frame) and evaluated on this route's
     segments. Near frames must come from another drive than the goal (``ranking`` groups)."""
-    from feelwm_jax.bench import rendered_routes
 
     cfg = cfg or rendered_routes.DriveConfig(routes=("forest", "hill", "park"), seconds=22.0)
     t0 = time.perf_counter()

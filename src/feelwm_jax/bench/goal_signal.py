@@ -39,10 +39,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import encoders, similarity
 from feelwm_jax import plan as plan_mod
-from feelwm_jax import similarity
-from feelwm_jax.encoders import preprocess
+from feelwm_jax.bench.timing import machine
+from feelwm_jax.encoders import conv, patch, preprocess
 from feelwm_jax.eval import say
+from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.terrain import load_world_spec
+from feelwm_jax.sim.views import ViewRenderer
 
 
 @dataclass(frozen=True)
@@ -328,9 +333,6 @@ def training_views(seeds, repeats: int, routes, env_cfg=None, batch: int = 128, 
     """Views for fitting encoders: on each terrain seed (never the evaluation's), ``repeats`` passes over
     every route with their own pose draws, wider pose noise, arc speeds cycling 0.5 / 1.0 / 0.7 m/s and
     approach goals cycling 5 / 3 / 4 m ahead."""
-    from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.views import ViewRenderer
 
     out, t0 = [], time.perf_counter()
     for seed in seeds:
@@ -434,8 +436,6 @@ def _summary(row: dict) -> str:
 
 
 def _fitted_pca(kind: str, grid: int, dim: int, views: list[RouteViews], tmpdir) -> object:
-    from feelwm_jax import encoders
-    from feelwm_jax.encoders import patch
 
     rgb = np.concatenate([v.end_rgb.reshape(-1, *v.end_rgb.shape[-3:]) for v in views])
     depth = np.concatenate([v.end_depth.reshape(-1, *v.end_depth.shape[-2:]) for v in views])
@@ -455,11 +455,6 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
     ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder)."""
     import tempfile
 
-    from feelwm_jax import encoders
-    from feelwm_jax.bench.timing import machine
-    from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.views import ViewRenderer
 
     cfg = cfg or GoalSignalConfig.from_planner(plan_mod.PlannerConfig())
     env_cfg = dataclasses.replace(env_cfg or EnvConfig(), terrain_seed=eval_seed)
@@ -527,9 +522,6 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     import hashlib
     import json
 
-    from feelwm_jax.encoders import conv
-    from feelwm_jax.sim.env import EnvConfig
-    from feelwm_jax.sim.terrain import load_world_spec
 
     conv_cfg, fit_cfg = conv_cfg or conv.ConvConfig(), fit_cfg or conv.FitConfig()
     env_cfg = env_cfg or EnvConfig()

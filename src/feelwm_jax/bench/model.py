@@ -145,7 +145,7 @@ def _torch_replans(cfg: ModelConfig, pcfg, inputs, reps: int, jax_plan, compile_
     as the PyTorch codebases plan)."""
     import torch
 
-    from feelwm_jax.bench.torch_reference import TorchFeelWM, cem_plan
+    from feelwm_jax.bench.torch_reference import TorchFeelWM, cem_plan  # torch: a dev dependency only
 
     torch.set_grad_enabled(False)
     params, _, goals, keys, (tokens, proprio, past) = inputs

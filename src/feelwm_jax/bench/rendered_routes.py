@@ -27,6 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax.encoders import preprocess
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.explore import init_policy_batch, make_drive_chunk, reference_action
+from feelwm_jax.sim.world import build_world
 
 
 @dataclass(frozen=True)
@@ -99,10 +103,6 @@ def drive_reference(cfg: DriveConfig = DriveConfig(), log=None) -> list[Segment]
     about the same for a few worlds as for dozens on CPU, so more starts cost little more wall time.
     """
     # The simulator (MuJoCo, Warp) is imported here: the rest of the encoders package does without it.
-    from feelwm_jax.schema import FAILURES
-    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
-    from feelwm_jax.sim.explore import init_policy_batch, make_drive_chunk, reference_action
-    from feelwm_jax.sim.world import build_world
 
     log = log or (lambda _: None)
     t0 = time.perf_counter()

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax.bench.timing import machine, progress
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 
 def _peak_rss_gb() -> float:
@@ -55,7 +56,6 @@ def _raw_mjx_scan(model, n_phys: int):
 
 
 def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl: str, with_c: bool) -> dict:
-    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
     progress(f"[bench sim] {w} worlds: building the env")
     env = RoughTerrainEnv(EnvConfig(impl=impl), num_worlds=w)

@@ -29,6 +29,8 @@ import numpy as np
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
 from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch, make_drive_chunk
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
@@ -147,8 +149,6 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
 def _drive_program(env_cfg, num_worlds: int, steps: int):
     """The batched env and its compiled chunk, cached so that a rerun in the same process (resume)
     reuses the compilation."""
-    from feelwm_jax.sim.env import BatchedEnv, RoughTerrainEnv
-    from feelwm_jax.sim.explore import make_drive_chunk
 
     benv = BatchedEnv(RoughTerrainEnv(env_cfg, num_worlds=num_worlds))
     return benv, make_drive_chunk(benv, steps, render=True)
@@ -211,8 +211,6 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 def collect(out, episodes: int, seconds: float, world: str = "all", robot: str = "husky", num_worlds: int = 8,
             seed: int = 0, chunk_seconds: float = 2.0, log=None) -> dict:
     """Collect until ``out`` holds ``episodes`` complete episode files; returns the summary dict."""
-    from feelwm_jax.sim.env import EnvConfig
-    from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch
 
     if log is None:
         log = _progress_printer()
@@ -294,53 +292,3 @@ def _progress_printer(stream=None):
         stream.flush()
 
     return log
-
-
-# ----------------------------------------------------------------------------------------------- CLI
-
-
-def cmd_collect(args) -> int:
-    from feelwm_jax.sim.routes import list_routes
-    from feelwm_jax.sim.spec import SpecError
-    from feelwm_jax.sim.world import ROBOTS
-
-    valid = ["all", *list_routes()]
-    if args.world not in valid:
-        print(f"error: unknown world {args.world!r}; valid: {', '.join(valid)}", file=sys.stderr)
-        return 2
-    if args.robot not in ROBOTS:
-        print(f"error: unknown robot {args.robot!r}; valid: {', '.join(ROBOTS)}", file=sys.stderr)
-        return 2
-    for name, v in (("--episodes", args.episodes), ("--seconds", args.seconds), ("--worlds", args.worlds),
-                    ("--chunk-seconds", args.chunk_seconds)):
-        if v <= 0:
-            print(f"error: {name} must be positive, got {v}", file=sys.stderr)
-            return 2
-    try:
-        s = collect(args.out, args.episodes, args.seconds, world=args.world, robot=args.robot,
-                    num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds)
-    except (CollectError, SpecError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    run = s["this_run"]
-    print(f"{s['episodes']} episodes in {s['out']} ({run['new_episodes']} new this run, round {run['round']}, "
-          f"{run['wall_s']:.1f} s wall)")
-    print("end reasons: " + ", ".join(f"{k} {v}" for k, v in s["end_reasons"].items()))
-    print("failures: " + ", ".join(f"{k} {v}" for k, v in s["failures"].items())
-          + f" ({s['episodes_with_failure']} of {s['episodes']} episodes end in a failure)")
-    print(f"positive rate: {s['positive_fraction_1s']:.4f} of {s['samples']} 100 Hz samples lie within "
-          f"{POSITIVE_WINDOW_S:g} s before a failure")
-    return 0
-
-
-def register(sub, bench_sub=None) -> None:
-    c = sub.add_parser("collect", help="record exploratory driving in B MJX worlds, one MCAP file per episode")
-    c.add_argument("--robot", default="husky")
-    c.add_argument("--world", default="all", help="route to start on (park, forest, hill) or all")
-    c.add_argument("--episodes", type=int, required=True, help="stop when the folder holds this many episodes")
-    c.add_argument("--seconds", type=float, default=30.0, help="time limit of one episode (s)")
-    c.add_argument("--worlds", type=int, default=8, help="parallel worlds")
-    c.add_argument("--out", required=True, help="folder of episode_NNNNN.mcap files (rerun to resume)")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--chunk-seconds", type=float, default=2.0, help="simulated seconds per compiled chunk")
-    c.set_defaults(func=cmd_collect)

@@ -21,6 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax import encoders
+from feelwm_jax.data import features
+from feelwm_jax.data.mcap_io import EpisodeError, read_episode
+from feelwm_jax.encoders import EncoderSpec, patch, prepare
+from feelwm_jax.schema import PROPRIO_CHANNELS
+
 SCHEMA_VERSION = 1
 ARRAYS = ("tokens", "proprio", "window_valid", "targets", "targets_valid", "labels", "poses", "frame_times")
 
@@ -72,10 +78,6 @@ class EpisodeArrays:
 def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min_frames: int,
                     val_fraction: float, split_seed: int, encode_batch: int,
                     hazard: tuple[str, float] | None = None) -> EpisodeArrays:
-    from feelwm_jax import encoders
-    from feelwm_jax.data import features
-    from feelwm_jax.data.mcap_io import EpisodeError, read_episode
-    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     rec = read_episode(path)
     nf = len(rec.frame_times)
@@ -133,8 +135,6 @@ def encode_frames(encoder, frames: np.ndarray, batch: int) -> np.ndarray:
 def _fit_patch_encoder(name: str, files, options: dict, val_fraction: float, split_seed: int, path: Path,
                        max_frames: int, log) -> None:
     """Fit a patch PCA encoder on training-split frames (the dataset's own), save it to ``path``."""
-    from feelwm_jax.data.mcap_io import EpisodeError, read_episode
-    from feelwm_jax.encoders import EncoderSpec, patch, prepare
 
     d = patch.PatchConfig()
     cfg = patch.PatchConfig(kind=name.removeprefix("patch_"), image_size=options.get("image_size") or d.image_size,
@@ -169,10 +169,6 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
     ``hazard=(target name, threshold)``: for real logs without failure events, a frame whose raw target
     channel (e.g. roughness) exceeds the threshold is labelled like a failure (unsafe within
     ``label_interval`` before it), in addition to any recorded failures."""
-    from feelwm_jax import encoders
-    from feelwm_jax.data import features
-    from feelwm_jax.data.mcap_io import EpisodeError
-    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     episodes_dir, out = Path(episodes_dir), Path(out)
@@ -183,7 +179,6 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
         raise DatasetError(f"{out} already exists; choose another --out or remove it")
     if hazard is not None and hazard[0] not in features.TARGET_NAMES:
         raise DatasetError(f"hazard target {hazard[0]!r} is not one of {', '.join(features.TARGET_NAMES)}")
-    from feelwm_jax.encoders import patch
 
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():

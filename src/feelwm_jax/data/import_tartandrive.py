@@ -32,7 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from feelwm_jax.data import resample as rs
-from feelwm_jax.data.import_ros import ImportConfig, ImportLogError, Streams, episodes_from_streams, run_imports
+from feelwm_jax.data.import_ros import (
+    ImportConfig,
+    ImportLogError,
+    Streams,
+    decode_image,
+    episodes_from_streams,
+    run_imports,
+)
 from feelwm_jax.geometry import rpy_from_quat
 
 IMU_FOLDERS = ("multisense_imu", "novatel_imu")
@@ -71,7 +78,6 @@ def _frames(run: Path, size: int):
     """(times [F], RGB frames [F, size, size, 3]) from ``image_left_color.tar`` or the extracted folder."""
     import cv2
 
-    from feelwm_jax.data.import_ros import decode_image
 
     class _Png:  # decode_image's CompressedImage input
         format = "png"

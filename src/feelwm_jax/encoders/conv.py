@@ -35,6 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import similarity
+from feelwm_jax.encoders.patch import read_encoder_file
+
 FORMAT = "feelwm_conv_encoder/1"
 CHANNELS = 4
 
@@ -132,7 +135,6 @@ def save(path: str | Path, params: dict, cfg: ConvConfig, meta: dict | None = No
 
 def load(path: str | Path) -> tuple[dict, ConvConfig, dict]:
     """(params, config, training metadata) from ``save``; the error says what is wrong with anything else."""
-    from feelwm_jax.encoders.patch import read_encoder_file
 
     flat, meta = read_encoder_file(path, FORMAT, "conv encoder", f"train one with `feelwm fit-encoder --out {path}`")
     cfg = ConvConfig(**json.loads(meta["config"]))
@@ -154,7 +156,6 @@ def load(path: str | Path) -> tuple[dict, ConvConfig, dict]:
 def ranking_loss(params, cfg: ConvConfig, fit: FitConfig, candidates, goals, distances) -> jax.Array:
     """Listwise cross-entropy (module docstring). candidates [b, A, S, S, 4], goals [b, S, S, 4],
     distances [b, A] metres."""
-    from feelwm_jax import similarity
 
     b, a = candidates.shape[:2]
     cand = encode(params, candidates.reshape(b * a, *candidates.shape[2:]), cfg).reshape(b, a, cfg.num_tokens, cfg.dim)

@@ -27,7 +27,9 @@ import numpy as np
 
 from feelwm_jax import config, train
 from feelwm_jax.batch import Batch
+from feelwm_jax.data.sampler import DatasetSource
 from feelwm_jax.data.synthetic import SyntheticSource
+from feelwm_jax.eval.physical import physical_future
 from feelwm_jax.losses import pos_weight_from_frequency, visual_terms
 from feelwm_jax.stats import roc_auc
 
@@ -146,7 +148,6 @@ def synthetic_fidelity(variant: str, steps: int = 300, batch_size: int = 16, see
     held_out = [src.batch(i, stream=1) for i in range(eval_batches)]
     result = offline_fidelity(state.params, cfg, held_out, pw)
     if cfg.model.physical_heads:  # the physical future of the same rollouts (eval.physical, the paper's Fig. 3)
-        from feelwm_jax.eval.physical import physical_future
 
         names = [f"target_{i}" for i in range(cfg.model.num_targets)]
         result["physical"] = physical_future(state.params, cfg, held_out, names)
@@ -155,7 +156,6 @@ def synthetic_fidelity(variant: str, steps: int = 300, batch_size: int = 16, see
 
 def dataset_fidelity(model, batches: int = 16, batch_size: int = 16, seed: int = 0) -> dict:
     """``offline_fidelity`` of a loaded model (``eval.models.load_model``) on its dataset's validation split."""
-    from feelwm_jax.data.sampler import DatasetSource
 
     cfg = dataclasses.replace(config.Config(), model=model.model_cfg)
     src = DatasetSource(model.dataset, model.model_cfg, batch_size, seed=seed, prefetch=0)

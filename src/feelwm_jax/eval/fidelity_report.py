@@ -20,6 +20,11 @@ import numpy as np
 
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
+from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig, candidate_fidelity
+from feelwm_jax.eval.fidelity import dataset_fidelity
+from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
+from feelwm_jax.eval.pipeline import shared_encoder
+from feelwm_jax.sim.routes import as_route
 
 TARGETS = {"copy_ratio_at_1s": 0.7, "shuffle_gap": 0.2, "spearman": 0.6, "risk_auc": 0.75}  # issue 13
 
@@ -136,11 +141,6 @@ def evaluate_fidelity(models: dict, routes, out, pcfg: plan_mod.PlannerConfig, r
                       log=say) -> dict:
     """Both fidelity halves for ``models`` (name -> ``eval.models.LoadedModel``, sharing one encoder and proprio
     statistics); writes ``out``; returns the JSON dict."""
-    from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig, candidate_fidelity
-    from feelwm_jax.eval.fidelity import dataset_fidelity
-    from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
-    from feelwm_jax.eval.pipeline import shared_encoder
-    from feelwm_jax.sim.routes import as_route
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,8 +26,13 @@ import numpy as np
 
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
+from feelwm_jax.paths import envs_dir
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.explore import make_drive_chunk, reference_action
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.terrain import load_world_spec
+from feelwm_jax.sim.world import build_world, with_routes
 
 # Goal images every 5 m of the reference traversal: at this spacing the straight lines between goal
 # positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
@@ -80,8 +85,6 @@ def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float)
     import hashlib
     import json
 
-    from feelwm_jax.paths import envs_dir
-    from feelwm_jax.sim.terrain import load_world_spec
 
     spec, _ = load_world_spec(env_cfg.world)
     robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
@@ -107,9 +110,6 @@ def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
 def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, env_cfg: EnvConfig | None = None,
                  chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
     """Drive every route's reference line once (one world per route) and keep its goal frames."""
-    from feelwm_jax.sim.explore import make_drive_chunk, reference_action
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.world import build_world, with_routes
 
     rs = [as_route(r) for r in routes]
     routes = [r.name for r in rs]
@@ -176,7 +176,6 @@ def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, s
     """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones
     and those recorded in another world (``world_fingerprint``). ``routes``: names or Route objects (e.g.
     ``routes.section``s); the result is keyed by route name."""
-    from feelwm_jax.sim.routes import as_route
 
     by_name = {r.name: r for r in (as_route(x) for x in routes)}
     routes = list(by_name)

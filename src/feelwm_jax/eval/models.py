@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax import checkpoint, encoders
 from feelwm_jax.config import ModelConfig
+from feelwm_jax.data.dataset import load_manifest
 
 
 @dataclass
@@ -24,7 +26,6 @@ class LoadedModel:
 
 def resolve_checkpoint(path) -> Path:
     """A checkpoint folder (with meta.json), or a run folder whose checkpoints/ holds one (the latest)."""
-    from feelwm_jax import checkpoint
 
     path = Path(path)
     if (path / "meta.json").exists():
@@ -38,7 +39,6 @@ def resolve_checkpoint(path) -> Path:
 
 def encoder_from_manifest(dataset: Path, manifest: dict):
     """The dataset's frozen encoder, loaded exactly as the dataset was built."""
-    from feelwm_jax import encoders
 
     enc = manifest["encoder"]
     name, weights = enc["name"], enc.get("weights")
@@ -52,8 +52,6 @@ def encoder_from_manifest(dataset: Path, manifest: dict):
 def load_model(ckpt, dataset=None) -> LoadedModel:
     """Parameters, config, encoder and proprio stats of a trained model. ``dataset`` overrides the dataset
     folder recorded in the checkpoint (e.g. when the run was moved)."""
-    from feelwm_jax import checkpoint, encoders
-    from feelwm_jax.data.dataset import load_manifest
 
     path = resolve_checkpoint(ckpt)
     meta = checkpoint.read_meta(path)

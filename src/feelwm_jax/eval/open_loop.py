@@ -34,6 +34,7 @@ import numpy as np
 
 from feelwm_jax import plan as plan_mod
 from feelwm_jax import planner_model
+from feelwm_jax.data.dataset import load_manifest, open_arrays
 from feelwm_jax.geometry import integrate_pose_changes, pose_change
 
 CAMERA_HZ = 10.0  # frames per second of the datasets (the control rate of the recorded driving)
@@ -55,7 +56,6 @@ def make_queries(dataset, count: int = 100, horizon_s: float = 3.2, steps: int =
                  seed: int = 0, step_durations_s: tuple[float, ...] | None = None) -> dict:
     """``count`` seeded queries from ``dataset``'s validation split (distinct present frames, drawn uniformly
     over every frame that has a full context with complete proprio windows and its goal inside the episode)."""
-    from feelwm_jax.data.dataset import load_manifest, open_arrays
 
     durations = tuple(step_durations_s) if step_durations_s else (horizon_s / steps,) * steps
     if len(durations) != steps or abs(sum(durations) - horizon_s) > 1e-6:
@@ -86,7 +86,6 @@ def make_queries(dataset, count: int = 100, horizon_s: float = 3.2, steps: int =
 
 def load_queries(path, dataset) -> dict:
     """A query file, checked against ``dataset`` (the frames it indexes must be that dataset's)."""
-    from feelwm_jax.data.dataset import load_manifest
 
     q = json.loads(Path(path).read_text())
     if q.get("format") != QUERY_FORMAT:
@@ -110,7 +109,6 @@ class QueryInputs:
 
 
 def query_inputs(dataset, queries: dict) -> QueryInputs:
-    from feelwm_jax.data.dataset import load_manifest, open_arrays
 
     manifest = load_manifest(dataset)
     a = open_arrays(dataset, manifest)

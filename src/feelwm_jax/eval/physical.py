@@ -25,8 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from feelwm_jax import config, train
+from feelwm_jax import checkpoint, config, train
 from feelwm_jax.batch import Batch
+from feelwm_jax.data.dataset import load_manifest
+from feelwm_jax.data.sampler import DatasetSource
 from feelwm_jax.stats import r2_score, roc_auc
 
 MIN_SAMPLES = 8  # fewer real steps at a lead time than this: no R^2 / AUC there
@@ -111,9 +113,6 @@ def dataset_physical(model, horizon: int | None = None, batches: int = 32, batch
     """``physical_future`` of a loaded model (``eval.models.load_model``) on its dataset's validation split,
     rolled out ``horizon`` steps (default: the training horizon). The batches depend only on the dataset,
     ``seed``, the context length and ``horizon``, so models compared in one call see the same samples."""
-    from feelwm_jax import checkpoint
-    from feelwm_jax.data.dataset import load_manifest
-    from feelwm_jax.data.sampler import DatasetSource
 
     mcfg = model.model_cfg if horizon is None else dataclasses.replace(model.model_cfg, horizon=int(horizon))
     if mcfg.horizon < 1:

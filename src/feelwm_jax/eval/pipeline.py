@@ -23,15 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
-from feelwm_jax import checkpoint, planner_model, train
+from feelwm_jax import checkpoint, encoders, planner_model, train
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import Config, build_config, config_diff
 from feelwm_jax.data.dataset import load_manifest, model_shape
 from feelwm_jax.data.sources import open_source
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
-from feelwm_jax.eval.goals import GOAL_SPACING_M
+from feelwm_jax.eval.episodes import run_route
+from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
 from feelwm_jax.eval.models import LoadedModel, load_model
+from feelwm_jax.eval.report import format_table, write_report
+from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.world import build_world
 
 VARIANT_ORDER = ("visual", "noprop", "full")
 CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to goal", "straight"),
@@ -109,13 +114,11 @@ def shared_encoder(models):
     with: the loop encodes each camera frame once for all methods and standardizes proprio once. Models
     whose encoders differ in any parameter, or whose datasets' proprio statistics differ, are refused
     (evaluating them together would feed some of them tokens or inputs they were not trained on)."""
-    from feelwm_jax import encoders
 
     models = list(models.values()) if isinstance(models, dict) else list(models)
     if not models:
         raise ValueError("no models given")
     first = models[0]
-    from feelwm_jax.schema import PROPRIO_CHANNELS
 
     for m in models:
         if m.model_cfg.proprio_channels != len(PROPRIO_CHANNELS):
@@ -143,11 +146,6 @@ def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: i
                     notes=(), time_limit_s: float | None = None, mesh=None, log=say):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults.
     ``mesh``: split each route's worlds over its devices (``episodes.run_route``)."""
-    from feelwm_jax.eval.episodes import run_route
-    from feelwm_jax.eval.goals import load_or_record_goals
-    from feelwm_jax.eval.report import format_table, write_report
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.world import build_world
 
     routes = [as_route(r) for r in routes]
     out = Path(out)

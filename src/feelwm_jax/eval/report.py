@@ -21,6 +21,7 @@ import numpy as np
 
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.drive import write_video
+from feelwm_jax.sim.routes import load_route
 from feelwm_jax.sim.spec import SpecError
 from feelwm_jax.sim.terrain import Terrain, bilinear, save_map_png
 
@@ -206,7 +207,6 @@ def rolling_std(x, window: int) -> np.ndarray:
 
 
 def _route_of(r):
-    from feelwm_jax.sim.routes import load_route
 
     if getattr(r, "route_spec", None) is not None:
         return r.route_spec

@@ -18,6 +18,8 @@ import numpy as np
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import init_policy_batch, make_drive_chunk
+from feelwm_jax.sim.terrain import save_map_png
+from feelwm_jax.sim.world import build_world
 
 
 @dataclass
@@ -115,8 +117,6 @@ def write_video(frames: np.ndarray, path, fps: float, scale: int = 4, labels=Non
 def run_sim_command(world: str, num_worlds: int, seconds: float, out: str, seed: int = 0, video_worlds: int = 4,
                     episode_seconds: float = 30.0) -> dict:
     """``feelwm sim``: drive, then write sim.mp4, map.png and summary.json into ``out``."""
-    from feelwm_jax.sim.terrain import save_map_png
-    from feelwm_jax.sim.world import build_world
 
     log = lambda msg: print(msg, file=sys.stderr, flush=True)
     cfg = EnvConfig(start=world, episode_seconds=episode_seconds)

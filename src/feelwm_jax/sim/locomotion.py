@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import geometry as geo
+from feelwm_jax.paths import envs_dir
 
 LEGS = ("LF", "RF", "LH", "RH")
 # Per leg: +1 front / -1 hind, +1 left / -1 right.
@@ -152,7 +153,6 @@ def flat_ground_model():
     """The ANYmal-C-class model on a 100 m flat plane (C MuJoCo)."""
     import mujoco
 
-    from feelwm_jax.paths import envs_dir
 
     spec = mujoco.MjSpec.from_file(str(envs_dir() / "robots" / "anymal.xml"))
     floor = spec.worldbody.add_geom()

@@ -3,28 +3,27 @@
 from __future__ import annotations
 
 import json
-import sys
+
+from feelwm_jax.bench.sim import bench_sim
+from feelwm_jax.cli import UserError
+from feelwm_jax.sim.drive import run_sim_command
+from feelwm_jax.sim.routes import list_routes
+from feelwm_jax.sim.spec import SpecError
 
 
 def cmd_sim(args) -> int:
-    from feelwm_jax.sim.drive import run_sim_command
-    from feelwm_jax.sim.routes import list_routes
-    from feelwm_jax.sim.spec import SpecError
 
     valid = ["all", *list_routes()]
     if args.world not in valid:
-        print(f"error: unknown world {args.world!r}; valid: {', '.join(valid)}", file=sys.stderr)
-        return 2
+        raise UserError(f"unknown world {args.world!r}; valid: {', '.join(valid)}")
     for name, v in (("--worlds", args.worlds), ("--seconds", args.seconds)):
         if v <= 0:
-            print(f"error: {name} must be positive, got {v}", file=sys.stderr)
-            return 2
+            raise UserError(f"{name} must be positive, got {v}")
     try:
         summary = run_sim_command(args.world, args.worlds, args.seconds, args.out, seed=args.seed,
                                   video_worlds=args.video_worlds, episode_seconds=args.episode_seconds)
     except SpecError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     counts = summary["failures"]
     print(f"failures in {summary['worlds']} worlds x {summary['sim_seconds']:.0f} s: "
           + ", ".join(f"{k} {v}" for k, v in counts.items())
@@ -36,7 +35,6 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bench_sim(args) -> int:
-    from feelwm_jax.bench.sim import bench_sim
 
     result = bench_sim(tuple(args.worlds), control_steps=args.control_steps, reps=args.reps, impl=args.impl,
                        with_c=not args.no_c)
@@ -44,8 +42,8 @@ def cmd_bench_sim(args) -> int:
     return 0
 
 
-def register(sub, bench_sub) -> None:
-    s = sub.add_parser("sim", help="drive the exploratory policy in B MJX worlds; write a video and a map")
+def register(add) -> None:
+    s = add(('sim',))
     s.add_argument("--world", default="forest", help="route to start on (park, forest, hill) or all")
     s.add_argument("--worlds", type=int, default=8, help="parallel worlds")
     s.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
@@ -55,7 +53,7 @@ def register(sub, bench_sub) -> None:
     s.add_argument("--episode-seconds", type=float, default=30.0, help="time limit of one episode")
     s.set_defaults(func=cmd_sim)
 
-    b = bench_sub.add_parser("sim", help="env step vs raw mjx.step, render frames/s, C MuJoCo")
+    b = add(('bench', 'sim'))
     b.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 256, 512])
     b.add_argument("--control-steps", type=int, default=10, help="control steps (x10 physics) per timed call")
     b.add_argument("--reps", type=int, default=3, help="timed calls of each (env and raw alternate)")

@@ -5,30 +5,42 @@
 from __future__ import annotations
 
 import dataclasses
+import dataclasses as dc
 import json
 import math
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
+
+from feelwm_jax import encoders, parallel, plan
+from feelwm_jax.bench import closed_loop as closed_loop_bench
+from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
+from feelwm_jax.cli import UserError
+from feelwm_jax.config import PRESETS
+from feelwm_jax.encoders import conv
+from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig
+from feelwm_jax.eval.closed_loop import LoopConfig, Method
+from feelwm_jax.eval.fidelity_report import evaluate_fidelity
+from feelwm_jax.eval.models import load_model
+from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_queries
+from feelwm_jax.eval.physical import evaluate_physical
+from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
+from feelwm_jax.sim.env import EnvConfig
+from feelwm_jax.sim.routes import load_route, section
 
 GOAL_SPACING_M = 5.0  # = eval.goals.GOAL_SPACING_M (kept here so that building the parser imports nothing heavy)
 
 
 def cmd_eval_closed_loop(args) -> int:
-    import numpy as np
 
-    from feelwm_jax import encoders, parallel, plan
-    from feelwm_jax.eval.closed_loop import LoopConfig, Method
-    from feelwm_jax.eval.models import load_model
-    from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
 
     if args.episodes < 1:
-        print("error: --episodes must be >= 1", file=sys.stderr)
-        return 2
+        raise UserError("--episodes must be >= 1")
     if not args.ckpt and not args.controllers:
-        print("error: nothing to evaluate: give --ckpt and/or --controllers", file=sys.stderr)
-        return 2
+        raise UserError("nothing to evaluate: give --ckpt and/or --controllers")
     try:
         models = [load_model(c, args.dataset) for c in args.ckpt]
         if models:
@@ -42,8 +54,7 @@ def cmd_eval_closed_loop(args) -> int:
                                     **({"grid": grid, "dim": dim} if args.encoder != encoders.CONV else {}))
             stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     methods, params = [], []
     for c, m in zip(args.ckpt, models, strict=True):
         label = _checkpoint_label(c)
@@ -70,8 +81,7 @@ def cmd_eval_closed_loop(args) -> int:
             parallel.check_divisible(len(methods) * args.episodes, mesh,
                                      f"worlds ({len(methods)} methods x {args.episodes} episodes)")
         except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+            raise UserError(str(e)) from e
     results = evaluate_routes(methods, tuple(params), encoder, stats,
                               routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
@@ -89,10 +99,6 @@ def _checkpoint_label(path) -> str:
 
 
 def cmd_eval_fidelity(args) -> int:
-    from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig
-    from feelwm_jax.eval.fidelity_report import evaluate_fidelity
-    from feelwm_jax.eval.models import load_model
-    from feelwm_jax.eval.pipeline import planner_for
 
     try:
         ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
@@ -115,15 +121,12 @@ def cmd_eval_fidelity(args) -> int:
                                    batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
                                    seed=args.seed)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     print(json.dumps({"out": args.out, "targets_met": result["targets_met"]}))
     return 0
 
 
 def cmd_eval_physical(args) -> int:
-    from feelwm_jax.eval.models import load_model
-    from feelwm_jax.eval.physical import evaluate_physical
 
     try:
         if args.batches < 1 or args.batch_size < 1:
@@ -137,8 +140,7 @@ def cmd_eval_physical(args) -> int:
             models[name] = m
         result = evaluate_physical(models, args.out, args.horizon_steps, args.batches, args.batch_size, args.seed)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     print(json.dumps({"out": args.out, "groups": {v: {"within": g["within"]["r2_mean"]["mean"],
                                                       "beyond": g["beyond"]["r2_mean"]["mean"],
                                                       "auc_within": g["within"]["auc"]["mean"]}
@@ -147,11 +149,7 @@ def cmd_eval_physical(args) -> int:
 
 
 def cmd_eval_open_loop(args) -> int:
-    import dataclasses as dc
 
-    from feelwm_jax import plan
-    from feelwm_jax.eval.models import load_model
-    from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_queries
 
     try:
         models = {}
@@ -180,8 +178,7 @@ def cmd_eval_open_loop(args) -> int:
                           step_durations_s=tuple(queries["step_durations_s"]))
         result = evaluate_open_loop(models, dataset, queries, args.out, pcfg, args.lambda_fail, args.seed)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     print(json.dumps({"out": args.out, "queries": str(qfile),
                       "ade": {n: s["ade"]["mean"] for n, s in result["methods"].items()},
                       "rte": {n: s["rte"]["mean"] for n, s in result["methods"].items()}}))
@@ -189,9 +186,6 @@ def cmd_eval_open_loop(args) -> int:
 
 
 def cmd_bench_goal_signal(args) -> int:
-    from feelwm_jax import plan
-    from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal
-    from feelwm_jax.sim.env import EnvConfig
 
     cfg = GoalSignalConfig.from_planner(plan.PlannerConfig(), point_spacing_m=args.point_spacing,
                                         perturbations=args.perturbations, seed=args.seed)
@@ -209,17 +203,12 @@ def cmd_bench_goal_signal(args) -> int:
 
 
 def cmd_fit_encoder(args) -> int:
-    from feelwm_jax.bench.goal_signal import train_conv_encoder
-    from feelwm_jax.encoders import conv
 
     if args.steps < 1 or args.repeats < 1 or not args.seeds:
-        print("error: --steps and --repeats must be >= 1 and --seeds non-empty", file=sys.stderr)
-        return 2
+        raise UserError("--steps and --repeats must be >= 1 and --seeds non-empty")
     if 0 in args.seeds:
         print("warning: terrain seed 0 is the one the goal-signal benchmark and the closed loop use; an encoder "
               "trained on it is judged on its own training world", file=sys.stderr)
-    from feelwm_jax import encoders
-    from feelwm_jax.sim.env import EnvConfig
 
     size = EnvConfig().camera_size[0]
     convs = round(math.log2(size / args.grid)) if args.grid > 0 else 0
@@ -227,8 +216,7 @@ def cmd_fit_encoder(args) -> int:
         hidden = (16, 32, 64, 64)[: max(convs - 1, 0)]
         ccfg = conv.ConvConfig(image_size=size, grid=args.grid, dim=args.dim, channels=hidden)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
     out = args.out or encoders.default_conv_weights()
     summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg,
@@ -239,13 +227,12 @@ def cmd_fit_encoder(args) -> int:
 
 def routes_for(names, until_goal: int | None):
     """Routes by name, or their sections up to route goal ``until_goal``."""
-    from feelwm_jax.sim.routes import load_route, section
 
     try:
         routes = [load_route(n) for n in names]
         return routes if until_goal is None else [section(r, until_goal) for r in routes]
     except ValueError as e:  # SpecError is a ValueError
-        raise SystemExit(f"error: {e}") from e
+        raise UserError(str(e)) from e
 
 
 def _with_risk_floor(pcfg, args):
@@ -280,24 +267,20 @@ def worlds_mesh(args):
     runs in one process: several devices of one host are fine, several processes are refused (tried on
     this CPU with two processes: the second process's world reset failed on an array spanning both
     processes that reached the compiled reset as a constant; README, "Beyond one device")."""
-    import jax
 
-    from feelwm_jax import parallel
 
     try:
         mesh = parallel.mesh_for(args.devices, parallel.WORLDS, args.distributed)
     except ValueError as e:
-        raise SystemExit(f"error: {e}") from e
+        raise UserError(str(e)) from e
     if jax.process_count() > 1:
-        raise SystemExit(f"error: the closed loop runs in one process ({jax.process_count()} were started): "
+        raise UserError(f"the closed loop runs in one process ({jax.process_count()} were started): "
                          "use --devices on one host; multi-process closed loop is not supported yet")
     return mesh
 
 
-def register(sub) -> None:
-    e = sub.add_parser("eval", help="evaluations")
-    esub = e.add_subparsers(dest="eval", required=True)
-    c = esub.add_parser("closed-loop", help="closed-loop navigation on the sim routes with image goals")
+def _register_eval(add) -> None:
+    c = add(('eval', 'closed-loop'))
     c.add_argument("--ckpt", nargs="*", default=[], help="checkpoint folders or training run folders (none: only the "
                    "model-free methods of --controllers)")
     c.add_argument("--encoder", default="patch_conv", help="with no --ckpt: the encoder of the goal images")
@@ -313,9 +296,7 @@ def register(sub) -> None:
     c.add_argument("--out", required=True, help="report folder (report.md, metrics.json, figures, video)")
     add_protocol_args(c, candidates=64, iterations=2, episodes=10)
     c.set_defaults(func=cmd_eval_closed_loop)
-    f = esub.add_parser("fidelity", help="does a world model predict what its actions do, and rank the planner's "
-                        "candidates as the world does? (held-out loss vs copy baseline, action-shuffle gap, "
-                        "candidate-ranking Spearman and risk AUC on simulator states)")
+    f = add(('eval', 'fidelity'))
     f.add_argument("--ckpt", nargs="+", required=True, help="checkpoint or training run folders (one encoder)")
     f.add_argument("--dataset", default=None, help="their dataset (default: the one recorded in the checkpoint)")
     f.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
@@ -341,9 +322,7 @@ def register(sub) -> None:
     f.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=cmd_eval_fidelity)
-    p = esub.add_parser("physical", help="the physical future (paper Fig. 3): R^2 of the predicted proprio features "
-                        "and the failure-risk AUC per lead time, within the supervision horizon and beyond, mean +- "
-                        "std over the checkpoints of each variant")
+    p = add(('eval', 'physical'))
     p.add_argument("--ckpt", nargs="+", required=True, help="checkpoint or training run folders (one dataset; "
                    "several of one variant are its seeds)")
     p.add_argument("--dataset", default=None, help="their dataset (default: the one recorded in the checkpoint)")
@@ -354,9 +333,7 @@ def register(sub) -> None:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out samples (the same for every model)")
     p.set_defaults(func=cmd_eval_physical)
-    o = esub.add_parser("open-loop", help="open-loop planning against recorded trajectories (paper Table 1, NWM's "
-                        "protocol): ADE, RTE, ATE of each model's CEM plan toward the goal image, and two model-free "
-                        "rows, on fixed seeded queries of the validation split")
+    o = add(('eval', 'open-loop'))
     o.add_argument("--ckpt", nargs="*", default=[], help="checkpoint or training run folders (one dataset)")
     o.add_argument("--dataset", default=None, help="the dataset (default: the one recorded in the first checkpoint)")
     o.add_argument("--out", required=True, help="folder: open_loop.json, open_loop.md, open_loop_examples.png, and "
@@ -375,10 +352,9 @@ def register(sub) -> None:
     o.set_defaults(func=cmd_eval_open_loop)
 
 
-def register_bench(bench_sub) -> None:
+def _register_bench_goal_signal(add) -> None:
     """``feelwm bench goal-signal``."""
-    b = bench_sub.add_parser("goal-signal", help="does the planner's goal similarity on TRUE views pick the "
-                             "candidate nearest the goal? (no model)")
+    b = add(('bench', 'goal-signal'))
     b.add_argument("--encoders", nargs="+", default=["patch_conv", "patch_dct", "patch_pool", "patch_randproj",
                                                      "patch_pca", "patch_pca_white"])
     b.add_argument("--grids", type=int, nargs="+", default=[4, 8], help="patch grids of the training-free ones")
@@ -398,9 +374,9 @@ def register_bench(bench_sub) -> None:
     b.set_defaults(func=cmd_bench_goal_signal)
 
 
-def register_fit_encoder(sub) -> None:
+def _register_fit_encoder(add) -> None:
     """``feelwm fit-encoder``."""
-    f = sub.add_parser("fit-encoder", help="train the patch_conv encoder on rendered views of other terrain seeds")
+    f = add(('fit-encoder',))
     f.add_argument("--out", default=None, help="safetensors file (default: envs/encoders/patch_conv.safetensors)")
     f.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="terrain seeds to render views on")
     f.add_argument("--repeats", type=int, default=3, help="passes over each route per seed")
@@ -414,3 +390,40 @@ def register_fit_encoder(sub) -> None:
                    help="also train on approach groups (speed x yaw-rate arcs), alternating with the arc groups: "
                         "halves the approach regret, costs arc choice and heading sweep (README)")
     f.set_defaults(func=cmd_fit_encoder)
+
+
+def cmd_bench_closed_loop(args) -> int:
+    try:
+        result = closed_loop_bench.bench_closed_loop(
+            tuple(args.worlds), steps=args.steps, reps=args.reps, part_reps=args.part_reps, preset=args.preset,
+            candidates=args.candidates, iterations=args.iterations, budget_s=args.budget_s, devices=args.devices)
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0
+
+
+def _register_bench_closed_loop(add) -> None:
+    """``feelwm bench closed-loop``."""
+
+    b = add(('bench', 'closed-loop'))
+    b.add_argument("--worlds", type=int, nargs="+", default=[1, 16, 64])
+    b.add_argument("--steps", type=int, default=8, help="control steps per timed run (replan every 4)")
+    b.add_argument("--reps", type=int, default=2, help="timed runs of the whole loop (median)")
+    b.add_argument("--part-reps", type=int, default=3, help="timed calls of each part alone (median)")
+    b.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    b.add_argument("--candidates", type=int, default=16)
+    b.add_argument("--iterations", type=int, default=1)
+    b.add_argument("--budget-s", type=float, default=None,
+                   help="skip a world count estimated (from the smaller one) to take longer than this")
+    b.add_argument("--devices", type=int, default=None, help="also time the loop with its worlds split over N "
+                   "devices (on CPU: XLA_FLAGS=--xla_force_host_platform_device_count=N)")
+    b.add_argument("--json", action="store_true", help="one-line JSON")
+    b.set_defaults(func=cmd_bench_closed_loop)
+
+
+def register(add) -> None:
+    _register_eval(add)
+    _register_bench_goal_signal(add)
+    _register_fit_encoder(add)
+    _register_bench_closed_loop(add)

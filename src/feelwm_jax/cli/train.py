@@ -1,48 +1,49 @@
-"""The ``feelwm`` command."""
+"""``feelwm train``, ``feelwm config``, ``feelwm bench train-step`` and ``feelwm bench planner``."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 
+import jax
 import numpy as np
+
+from feelwm_jax import model, parallel, train
+from feelwm_jax.bench import model as benchmarking
+from feelwm_jax.cli import UserError
+from feelwm_jax.config import PRESETS, VARIANTS, ConfigError, get_preset
+from feelwm_jax.config import build_config as build
+from feelwm_jax.data.dataset import DatasetError, load_manifest, model_shape
+from feelwm_jax.data.sources import open_source
 
 
 def build_config(args):
     """The Config ``feelwm train`` builds from its arguments: preset, variant, batch size, seed, --model and
     --train-config overrides, and the proprio shape and target channels of --dataset."""
-    from feelwm_jax.config import ConfigError
-    from feelwm_jax.config import build_config as build
 
     shape = None
     if getattr(args, "dataset", None):
-        from feelwm_jax.data.dataset import DatasetError, load_manifest, model_shape
 
         try:
             shape = model_shape(load_manifest(args.dataset))
         except DatasetError as e:
-            raise SystemExit(f"error: {e}") from e
+            raise UserError(str(e)) from e
     try:
         return build(args.preset, args.variant, batch_size=args.batch_size, seed=args.seed,
                      model_overrides=getattr(args, "model", None) or (),
                      train_overrides=getattr(args, "train_config", None) or (), data_shape=shape,
                      model_label="--model", train_label="--train-config")
     except ConfigError as e:
-        raise SystemExit(f"error: {e}") from e
+        raise UserError(str(e)) from e
 
 
 def cmd_train(args) -> int:
-    from feelwm_jax import parallel, train
-    from feelwm_jax.data.dataset import DatasetError
-    from feelwm_jax.data.sources import open_source
 
     try:
         mesh = parallel.mesh_for(args.devices, parallel.DATA, args.distributed)
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise UserError(str(err)) from err
     cfg = build_config(args)
     try:
         source = open_source(cfg, args.dataset)
@@ -51,8 +52,7 @@ def cmd_train(args) -> int:
             checkpoint_every=args.checkpoint_every, eval_batches=args.eval_batches,
             log=lambda s: print(s, flush=True))
     except (train.RunRefused, DatasetError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise UserError(str(err)) from err
     except train.NonFiniteLossError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
@@ -61,10 +61,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_config(args) -> int:
-    import jax
 
-    from feelwm_jax import model
-    from feelwm_jax.config import get_preset
 
     cfg = get_preset(args.preset)
     cfg = dataclasses.replace(cfg, model=cfg.model.with_variant(args.variant))
@@ -75,15 +72,13 @@ def cmd_config(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from feelwm_jax.bench import model as benchmarking
 
     if args.bench == "train-step":
         try:
             result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters,
                                                    devices=args.devices)
         except ValueError as err:  # a device count JAX does not have, or a batch it does not divide
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+            raise UserError(str(err)) from err
     else:
         result = benchmarking.bench_planner(
             args.preset, candidates=args.candidates, iterations=args.iterations, envs=args.envs, reps=args.reps,
@@ -94,14 +89,8 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from feelwm_jax import parallel
-    from feelwm_jax.config import PRESETS, VARIANTS
-
-    parser = argparse.ArgumentParser(prog="feelwm", description="Feel-WM world model in pure JAX")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    t = sub.add_parser("train", help="train a world model and write checkpoints")
+def register(add) -> None:
+    t = add(('train',))
     src = t.add_mutually_exclusive_group(required=True)
     src.add_argument("--synthetic", action="store_true", help="train on the synthetic sequence source")
     src.add_argument("--dataset", default=None, help="train on a dataset folder built by feelwm build-dataset")
@@ -123,14 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override TrainConfig fields of the preset, e.g. grad_clip_scope=module learning_rate=1e-3")
     t.set_defaults(func=cmd_train)
 
-    c = sub.add_parser("config", help="print a preset's config and parameter count")
+    c = add(('config',))
     c.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     c.add_argument("--variant", choices=sorted(VARIANTS), default="full")
     c.set_defaults(func=cmd_config)
 
-    b = sub.add_parser("bench", help="benchmarks that print JSON")
-    bsub = b.add_subparsers(dest="bench", required=True)
-    bt = bsub.add_parser("train-step", help="train_step compile time and samples/s")
+    bt = add(('bench', 'train-step'))
     bt.add_argument("--presets", nargs="+", default=["tiny", "cpu"], choices=sorted(PRESETS))
     bt.add_argument("--batch-size", type=int, default=None, help="default: each preset's batch size")
     bt.add_argument("--iters", type=int, default=5, help="timed steady-state steps")
@@ -138,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also time the data-parallel step over N devices (same process, same global batch)")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench)
-    bp = bsub.add_parser("planner", help="CEM replanning speed vs a PyTorch reference, and scaling")
+    bp = add(('bench', 'planner'))
     bp.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     bp.add_argument("--candidates", type=int, default=64)
     bp.add_argument("--iterations", type=int, default=2)
@@ -151,42 +138,3 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip scaling entries estimated to take longer than this")
     bp.add_argument("--json", action="store_true", help="one-line JSON")
     bp.set_defaults(func=cmd_bench)
-
-    from feelwm_jax.encoders.cli import register as register_encoders
-
-    register_encoders(sub, bsub)  # `feelwm encode` and `feelwm bench encoders`
-    from feelwm_jax.sim.cli import register as register_sim
-
-    register_sim(sub, bsub)  # `feelwm sim` and `feelwm bench sim`
-    from feelwm_jax.data.cli_dataset import register as register_dataset
-
-    register_dataset(sub)  # `feelwm build-dataset`
-    from feelwm_jax.data.cli_dataset import register_import
-
-    register_import(sub)  # `feelwm import ros`
-    from feelwm_jax.data.collect import register as register_collect
-
-    register_collect(sub, bsub)  # `feelwm collect`
-    from feelwm_jax.eval.cli import register as register_eval
-    from feelwm_jax.eval.cli import register_bench as register_goal_signal_bench
-    from feelwm_jax.eval.cli import register_fit_encoder
-
-    register_eval(sub)  # `feelwm eval closed-loop`
-    register_goal_signal_bench(bsub)  # `feelwm bench goal-signal`
-    register_fit_encoder(sub)  # `feelwm fit-encoder`
-    from feelwm_jax.bench.closed_loop import register_bench as register_closed_loop_bench
-
-    register_closed_loop_bench(bsub)  # `feelwm bench closed-loop`
-    from feelwm_jax.demo import register as register_demo
-
-    register_demo(sub)  # `feelwm demo`
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,17 +3,24 @@
 from __future__ import annotations
 
 import json
-import sys
+from pathlib import Path
+
+from feelwm_jax import encoders
+from feelwm_jax.cli import UserError
+from feelwm_jax.config import PRESETS, get_preset
+from feelwm_jax.data import collect as collect_mod
+from feelwm_jax.data.dataset import DatasetError, build_dataset
+from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
+from feelwm_jax.data.import_tartandrive import import_runs
+from feelwm_jax.sim.routes import list_routes
+from feelwm_jax.sim.spec import SpecError
+from feelwm_jax.sim.world import ROBOTS
 
 
 def cmd_build_dataset(args) -> int:
-    from feelwm_jax import encoders
-    from feelwm_jax.config import get_preset
-    from feelwm_jax.data.dataset import DatasetError, build_dataset
 
     if (args.hazard_target is None) != (args.hazard_threshold is None):
-        print("error: --hazard-target and --hazard-threshold go together", file=sys.stderr)
-        return 2
+        raise UserError("--hazard-target and --hazard-threshold go together")
     options = {}
     if args.encoder.startswith("patch_"):
         options = encoders.options_for(get_preset(args.preset).model)
@@ -23,8 +30,7 @@ def cmd_build_dataset(args) -> int:
                                  split_seed=args.split_seed, encoder_options=options,
                                  hazard=(args.hazard_target, args.hazard_threshold) if args.hazard_target else None)
     except (DatasetError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     summary = {"out": args.out, "frames": manifest["frames"], "episodes": len(manifest["episodes"]),
                "val_episodes": sum(e["split"] == "val" for e in manifest["episodes"]),
                "skipped": manifest["skipped"], "positive_fraction_train": manifest["positive_fraction_train"],
@@ -33,10 +39,9 @@ def cmd_build_dataset(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    from feelwm_jax.config import PRESETS
+def _register_build_dataset(add) -> None:
 
-    b = sub.add_parser("build-dataset", help="encode recorded MCAP episodes into a training dataset")
+    b = add(('build-dataset',))
     b.add_argument("episodes", help="folder of *.mcap episodes (feelwm collect)")
     b.add_argument("--encoder", required=True, help="frozen encoder (see feelwm encode --help)")
     b.add_argument("--weights", default=None, help="encoder weights file; a fitted patch encoder is fitted on the "
@@ -54,9 +59,7 @@ def register(sub) -> None:
 
 
 def cmd_import_ros(args) -> int:
-    from pathlib import Path
 
-    from feelwm_jax.data.import_ros import TopicMap, import_logs
 
     try:
         if args.mapping:
@@ -72,16 +75,13 @@ def cmd_import_ros(args) -> int:
             raise FileNotFoundError(f"no such log: {', '.join(missing)}")
         summary = import_logs([Path(p) for p in args.logs], args.out, topics, cfg)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     return _report_import(args, summary)
 
 
-def register_import(sub) -> None:
+def _register_import(add) -> None:
     """``feelwm import ros`` and ``feelwm import tartandrive``."""
-    i = sub.add_parser("import", help="driving logs recorded by others -> episode MCAPs for build-dataset")
-    isub = i.add_subparsers(dest="format", required=True)
-    r = isub.add_parser("ros", help="ROS 1 bags or ROS 2 bags (MCAP, SQLite) with standard message types")
+    r = add(('import', 'ros'))
     r.add_argument("logs", nargs="+", help="bag files (.bag, .mcap) or ROS 2 bag folders")
     r.add_argument("--out", required=True, help="folder for the episodes (<log>_<piece>.mcap) and "
                    "import_summary.json")
@@ -95,8 +95,7 @@ def register_import(sub) -> None:
                    help="the wheels' joint names in the JointState")
     _grid_options(r, robot="husky")
     r.set_defaults(func=cmd_import_ros)
-    t = isub.add_parser("tartandrive", help="TartanDrive 2.0 run folders (per-modality timestamps.txt + .npy, "
-                        "image_left_color.tar)")
+    t = add(('import', 'tartandrive'))
     t.add_argument("runs", nargs="+", help="run folders")
     t.add_argument("--out", required=True, help="folder for the episodes and import_summary.json")
     t.add_argument("--imu", default="multisense_imu", choices=["multisense_imu", "novatel_imu"])
@@ -115,7 +114,6 @@ def _report_import(args, summary: dict) -> int:
 
 
 def _import_config(args):
-    from feelwm_jax.data.import_ros import ImportConfig
 
     return ImportConfig(max_gap_s=args.max_gap, min_episode_s=args.min_seconds, image_size=args.image_size,
                         robot=args.robot)
@@ -130,9 +128,7 @@ def _grid_options(p, robot: str) -> None:
 
 
 def cmd_import_tartandrive(args) -> int:
-    from pathlib import Path
 
-    from feelwm_jax.data.import_tartandrive import import_runs
 
     try:
         cfg = _import_config(args)
@@ -141,6 +137,50 @@ def cmd_import_tartandrive(args) -> int:
             raise FileNotFoundError(f"no such run folder: {', '.join(missing)}")
         summary = import_runs([Path(p) for p in args.runs], args.out, cfg, args.hazard_threshold, args.imu, args.odom)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from e
     return _report_import(args, summary)
+
+def cmd_collect(args) -> int:
+
+    valid = ["all", *list_routes()]
+    if args.world not in valid:
+        raise UserError(f"unknown world {args.world!r}; valid: {', '.join(valid)}")
+    if args.robot not in ROBOTS:
+        raise UserError(f"unknown robot {args.robot!r}; valid: {', '.join(ROBOTS)}")
+    for name, v in (("--episodes", args.episodes), ("--seconds", args.seconds), ("--worlds", args.worlds),
+                    ("--chunk-seconds", args.chunk_seconds)):
+        if v <= 0:
+            raise UserError(f"{name} must be positive, got {v}")
+    try:
+        s = collect_mod.collect(args.out, args.episodes, args.seconds, world=args.world, robot=args.robot,
+                                num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds)
+    except (collect_mod.CollectError, SpecError) as e:
+        raise UserError(str(e)) from e
+    run = s["this_run"]
+    print(f"{s['episodes']} episodes in {s['out']} ({run['new_episodes']} new this run, round {run['round']}, "
+          f"{run['wall_s']:.1f} s wall)")
+    print("end reasons: " + ", ".join(f"{k} {v}" for k, v in s["end_reasons"].items()))
+    print("failures: " + ", ".join(f"{k} {v}" for k, v in s["failures"].items())
+          + f" ({s['episodes_with_failure']} of {s['episodes']} episodes end in a failure)")
+    print(f"positive rate: {s['positive_fraction_1s']:.4f} of {s['samples']} 100 Hz samples lie within "
+          f"{collect_mod.POSITIVE_WINDOW_S:g} s before a failure")
+    return 0
+
+
+def _register_collect(add) -> None:
+    c = add(('collect',))
+    c.add_argument("--robot", default="husky")
+    c.add_argument("--world", default="all", help="route to start on (park, forest, hill) or all")
+    c.add_argument("--episodes", type=int, required=True, help="stop when the folder holds this many episodes")
+    c.add_argument("--seconds", type=float, default=30.0, help="time limit of one episode (s)")
+    c.add_argument("--worlds", type=int, default=8, help="parallel worlds")
+    c.add_argument("--out", required=True, help="folder of episode_NNNNN.mcap files (rerun to resume)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--chunk-seconds", type=float, default=2.0, help="simulated seconds per compiled chunk")
+    c.set_defaults(func=cmd_collect)
+
+
+def register(add) -> None:
+    _register_build_dataset(add)
+    _register_import(add)
+    _register_collect(add)

@@ -15,7 +15,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from feelwm_jax.eval import say
+from feelwm_jax import encoders
+from feelwm_jax.config import get_preset
+from feelwm_jax.data.collect import collect
+from feelwm_jax.data.dataset import build_dataset
+from feelwm_jax.eval import pipeline, say
+from feelwm_jax.eval.report import format_table
+from feelwm_jax.sim.routes import load_route, section
 
 
 @dataclass(frozen=True)
@@ -38,13 +44,6 @@ class DemoConfig:
 
 
 def run_demo(cfg: DemoConfig, log=say) -> dict:
-    from feelwm_jax import encoders
-    from feelwm_jax.config import get_preset
-    from feelwm_jax.data.collect import collect
-    from feelwm_jax.data.dataset import build_dataset
-    from feelwm_jax.eval import pipeline
-    from feelwm_jax.eval.report import format_table
-    from feelwm_jax.sim.routes import load_route, section
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,8 +112,8 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    d = sub.add_parser("demo", help="the main job end to end on the embedded default (< 20 min on a 2-core CPU)")
+def register(add) -> None:
+    d = add(('demo',))
     d.add_argument("--out", default=None, help=f"run folder (default {DemoConfig.out}; rerun to reuse stages)")
     d.add_argument("--route", default=None, help=f"route to evaluate on (default {DemoConfig.route})")
     d.add_argument("--episodes", type=int, default=None, help=f"episodes per method (default {DemoConfig.episodes})")

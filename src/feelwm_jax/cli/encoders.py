@@ -16,7 +16,14 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import jax
 import numpy as np
+
+from feelwm_jax import encoders
+from feelwm_jax.bench.encoders import bench_encoders
+from feelwm_jax.cli import UserError
+from feelwm_jax.encoders import patch
 
 
 def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -28,7 +35,6 @@ def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         if arr.shape[-1] == 4:
             return arr[..., :3].astype(np.float32), arr[..., 3].astype(np.float32)
         return arr, None
-    import cv2
 
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
@@ -40,7 +46,6 @@ def _read_depth(path: Path) -> np.ndarray:
     if path.suffix == ".npy":
         depth = np.load(path, allow_pickle=False)
     else:
-        import cv2
 
         depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
@@ -53,7 +58,6 @@ def _read_depth(path: Path) -> np.ndarray:
 
 def _inputs(args, spec) -> np.ndarray:
     """Every image prepared for the encoder, in the order given -> [num_images, H, W, C]."""
-    from feelwm_jax import encoders
 
     paths = [Path(p) for p in args.images]
     missing = [str(p) for p in paths if not p.is_file()]
@@ -80,8 +84,6 @@ def _inputs(args, spec) -> np.ndarray:
 
 def _fit(args) -> None:
     """Fit a patch PCA encoder on the given frames and save it to --weights."""
-    from feelwm_jax import encoders
-    from feelwm_jax.encoders import patch
 
     kind = args.encoder.removeprefix("patch_")
     if kind not in patch.FITTED:
@@ -101,9 +103,7 @@ def _fit(args) -> None:
 
 
 def cmd_encode(args) -> int:
-    import jax
 
-    from feelwm_jax import encoders
 
     try:
         if args.encoder not in encoders.NAMES:
@@ -114,8 +114,7 @@ def cmd_encode(args) -> int:
                             with_cls=args.with_cls)
         inputs = _inputs(args, enc.spec)
     except (ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise UserError(str(err)) from err
     encode = jax.jit(enc.encode)
     t0 = time.perf_counter()
     chunks = []
@@ -133,7 +132,6 @@ def cmd_encode(args) -> int:
 
 
 def cmd_bench_encoders(args) -> int:
-    from feelwm_jax.bench.encoders import bench_encoders
 
     result = bench_encoders(dino_archs=args.dino, dino_sizes=args.dino_sizes, dino_batch=args.dino_batch,
                             patch_batches=args.patch_batches, iters=args.iters, ranking_routes=args.ranking_routes,
@@ -142,9 +140,8 @@ def cmd_bench_encoders(args) -> int:
     return 0
 
 
-def register(sub, bench_sub) -> None:
-    """Add ``encode`` to the top-level subparsers and ``encoders`` to ``bench``'s."""
-    e = sub.add_parser("encode", help="encode images into frozen-encoder patch tokens (.npy)")
+def register(add) -> None:
+    e = add(('encode',))
     e.add_argument("--encoder", required=True, help="dinov2, dinov2_vit{s,b,l,g}14[_reg], patch_conv (CPU "
                                                     "default), patch_dct, patch_pool, patch_randproj, patch_pca_white, "
                                                     "patch_pca")
@@ -161,7 +158,7 @@ def register(sub, bench_sub) -> None:
     e.add_argument("--batch-size", type=int, default=32)
     e.set_defaults(func=cmd_encode)
 
-    b = bench_sub.add_parser("encoders", help="encoder images/s (compile apart) and the cheap encoders' frame ranking")
+    b = add(('bench', 'encoders'))
     b.add_argument("--dino", nargs="*", default=["vits14", "vitb14"], help="DINOv2 archs at random init")
     b.add_argument("--dino-sizes", type=int, nargs="*", default=[224, 112])
     b.add_argument("--dino-batch", type=int, default=8)
