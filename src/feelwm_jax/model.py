@@ -390,7 +390,3 @@ def forward_train(
     context = Context(tokens[:t], None if cond is None else cond[:t])
     teacher = Context(tokens[t:], None if cond is None else cond[t:])
     return unroll(params, cfg, context, actions, teacher=teacher, teacher_force=teacher_force, key=key)
-
-
-def count_params(params: Params) -> int:
-    return sum(int(x.size) for x in jax.tree_util.tree_leaves(params))

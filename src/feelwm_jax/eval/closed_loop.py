@@ -40,6 +40,7 @@ from feelwm_jax.config import ModelConfig
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
 from feelwm_jax.geometry import pose_change
+from feelwm_jax.schema import PROPRIO_CHANNELS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
 from feelwm_jax.sim.explore import reference_action
@@ -47,6 +48,8 @@ from feelwm_jax.sim.views import ViewRenderer
 
 METHOD_KINDS = ("model", "reference", "straight", "oracle")
 PLANNED = ("model", "oracle")  # kinds that execute a CEM plan
+
+_ACC_Z = PROPRIO_CHANNELS.index("acc_z")
 
 
 @dataclass(frozen=True)
@@ -203,8 +206,8 @@ class ClosedLoop:
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
 
-    def observe(self, env_state: State):
-        """Encoded frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
+    def encode_views(self, env_state: State):
+        """Encoded camera frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
         rgb, depth = self._on_every_device(lambda d: self.env.render_batch(d, self._rc))(env_state.data)
         tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
         proprio = (env_state.obs["proprio"] - self.prop_mean) / self.prop_std
@@ -222,7 +225,7 @@ class ClosedLoop:
         return self._init_jit(env_state, key)
 
     def _init(self, env_state: State, key) -> LoopState:
-        tokens, proprio, _ = self.observe(env_state)
+        tokens, proprio, _ = self.encode_views(env_state)
         ctx_t, ctx_p, ctx_pose = self._fresh_context(tokens, proprio, pose3(env_state.obs["pose"]))
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
@@ -286,26 +289,39 @@ class ClosedLoop:
         return ref, jax.vmap(straight)(state, targets)
 
     def step(self, params, ls: LoopState):
-        """One control step for all worlds (the scan body; also callable on its own)."""
-        env = self.env
+        """One control step for all worlds (the scan body; also callable on its own): ``restart`` the worlds
+        whose episode ended, ``act`` (plan or control, then advance the physics), ``observe`` the result."""
         key, k_plan = jax.random.split(ls.key)
-        state = self._on_every_device(jax.vmap(env.reset_done))(ls.env)
+        ls, new_ep = self.restart(ls)
+        state, action, rates, plan_step = self.act(params, ls, new_ep, k_plan)
+        return self.observe(ls, state, action, rates, plan_step, key)
+
+    def restart(self, ls: LoopState):
+        """Worlds whose last step ended an episode start the next one (``env.reset_done``, the one place
+        episodes restart) with a context of their first frame and goal 0. Returns (loop state, new_ep [B])."""
+        state = self._on_every_device(jax.vmap(self.env.reset_done))(ls.env)
         new_ep = state.info["time"] <= 0.0
         # The restarted worlds' first frame: rendered only when some world restarted this step (rare),
         # otherwise the newest context frame stands in (and is not used).
-        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state)[:2],
+        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.encode_views(state)[:2],
                                        lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
         fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, pose3(state.obs["pose"]))
         sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
+        return ls, new_ep
+
+    def act(self, params, ls: LoopState, new_ep, key):
+        """Each world's action (its method's plan step or controller) and the physics advanced by it.
+        Returns (env state, action [B, 4], plan rates [B, H, 3], plan step [B])."""
+        state = ls.env
         # Every world replans every replan_every steps; a world restarted between two replans gets its own
         # plan at once (the whole batch is replanned and only it takes the result; restarts are rare) and
         # executes it from its first step until the next common replan.
         k = ls.step % self.cfg.replan_every
         take = (k == 0) | (new_ep & self.planned)  # a restarted controller world needs no plan
         if any(m.kind in PLANNED for m in self.methods):
-            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, k_plan, new_ep),
+            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, key, new_ep),
                                  lambda: ls.plan_rates)
         else:
             fresh = ls.plan_rates
@@ -318,8 +334,13 @@ class ClosedLoop:
             kid = self.kind_id[:, None]
             reference, straight_id = METHOD_KINDS.index("reference"), METHOD_KINDS.index("straight")
             action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
-        state = self._on_every_device(jax.vmap(env.step))(state, action)
-        tokens, proprio, rgb = self.observe(state)
+        state = self._on_every_device(jax.vmap(self.env.advance))(state, action)
+        return state, action, rates, plan_step
+
+    def observe(self, ls: LoopState, state: State, action, rates, plan_step, key):
+        """The new frame into every context, goals advanced, and the step's log. Returns (loop state, log)."""
+        env = self.env
+        tokens, proprio, rgb = self.encode_views(state)
         push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)
         xy_yaw = pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
@@ -329,7 +350,7 @@ class ClosedLoop:
                        goal_index, rates, plan_step + 1, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
-               "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, 2], "episode": state.info["episode"],
+               "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, _ACC_Z], "episode": state.info["episode"],
                "arrived": state.info["arrived"], "time": state.info["time"], "plan_rates": rates}
         if self.video_worlds:
             log["rgb"] = rgb[jnp.asarray(self.video_worlds)]

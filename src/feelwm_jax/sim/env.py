@@ -11,7 +11,7 @@ Every function here is written for one world; ``BatchedEnv`` vmaps them and jits
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -77,6 +77,21 @@ class EnvConfig:
             raise ValueError(f"start_mode must be 'along' or 'route_start', got {self.start_mode!r}")
         if self.camera_mount not in ("gimbal", "fixed"):
             raise ValueError(f"camera_mount must be 'gimbal' or 'fixed', got {self.camera_mount!r}")
+
+
+class _Substep(NamedTuple):
+    """What one physics substep of ``advance`` carries to the next."""
+
+    data: Any  # mjx Data
+    window: jax.Array  # [W, C] proprio window, oldest first
+    samples: jax.Array  # valid samples in the window
+    failed: jax.Array  # [len(FAILURES)] bool, sticky within the episode
+    failure_time: jax.Array  # [len(FAILURES)] s, -1 until it happens
+    stall_timer: jax.Array  # s the robot has been commanded but not moving
+    time: jax.Array  # s into the episode
+    distance: jax.Array  # m driven over the ground this episode
+    yaw_integral: jax.Array  # the yaw-rate controller's integral
+    ground_speed_avg: jax.Array  # 0.25 s moving average of the ground speed (the stall test)
 
 
 @jax.tree_util.register_dataclass
@@ -259,8 +274,9 @@ class RoughTerrainEnv:
 
     def reset_done(self, state: State) -> State:
         """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over.
-        ``step`` does this first; a policy that must see the new episode's first state calls it before acting
-        (a no-op for worlds that are not done)."""
+        The one place episodes restart: ``step`` calls it before ``advance``; a policy that must see the new
+        episode's first state calls it, acts, then calls ``advance`` (it is a no-op for worlds not done, but
+        advances every world's key)."""
         key, sub = jax.random.split(state.info["key"])
         fresh = self.reset(sub, placed=False)  # placed once below, after the selection
         fresh.info["key"] = key
@@ -283,17 +299,23 @@ class RoughTerrainEnv:
                      pick(fresh.metrics, state.metrics), info)
 
     def step(self, state: State, action) -> State:
-        """One control period for one world. ``action``: (dx, dy, dpsi, dt), body frame."""
+        """One control period for one world: ``reset_done``, then ``advance``. ``action``: (dx, dy, dpsi, dt),
+        body frame."""
+        return self.advance(self.reset_done(state), action)
+
+    def advance(self, state: State, action) -> State:
+        """One control period of a world whose episode is running (``reset_done`` already applied: a caller
+        that must see a restarted world's first state, as the closed loop does, resets it, acts, then
+        advances)."""
         from mujoco import mjx
 
         cfg = self.cfg
-        state = self.reset_done(state)
         action, bad = ctl.sanitize_action(jnp.asarray(action, jnp.float32), cfg.control)
         v_cmd, omega_cmd = ctl.pose_change_to_twist(action, cfg.control)
         info = dict(state.info)
 
-        def substep(carry, _):
-            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
+        def substep(c: _Substep, _):
+            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = c
             yaw_rate = window[-1, _GYRO_Z]  # body z rate from the gyro (the last sample)
             wheels, yaw_int = ctl.twist_to_wheels(v_cmd, omega_cmd, yaw_rate, yaw_int, TIMESTEP, cfg.control)
             data = data.replace(ctrl=wheels)
@@ -325,11 +347,12 @@ class RoughTerrainEnv:
             failed = failed | now
             dist = dist + ground * TIMESTEP
             samples = jnp.minimum(samples + 1, window.shape[0])
-            return (data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg), data.qpos[:3]
+            out = _Substep(data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg)
+            return out, data.qpos[:3]
 
-        carry = (state.data, state.obs["proprio"], state.obs["samples"], info["failed"], info["failure_time"],
-                 info["stall_timer"], info["time"], state.metrics["distance"], info["yaw_integral"],
-                 info["ground_speed_avg"])
+        carry = _Substep(state.data, state.obs["proprio"], state.obs["samples"], info["failed"],
+                         info["failure_time"], info["stall_timer"], info["time"], state.metrics["distance"],
+                         info["yaw_integral"], info["ground_speed_avg"])
         carry, positions = jax.lax.scan(substep, carry, None, length=cfg.substeps)
         data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
 
