@@ -20,6 +20,7 @@ from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
 from feelwm_jax.schema import FAILURES
@@ -138,30 +139,25 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     run = loop.make_run(chunk_steps)
     names = loop.method_of_world()
     max_steps = int(np.ceil(route.time_limit_s / dt)) + 1
-    logs: list[dict] = []
-    end_step = np.full(b, -1)
-    ends = {"arrived": 0, "failure": 0, "timeout": 0}
-    compile_s, t0, steps = None, time.perf_counter(), 0
+    ends = {"arrived": 0, "failure": 0, "timeout": 0, "ended": 0}
+    t0 = time.perf_counter()
     log(f"[eval {route_name}] {len(methods)} methods x {episodes} episodes = {b} worlds, "
         f"{planner_cfg.num_candidates} candidates x {planner_cfg.iterations} iterations, replan every "
         f"{loop_cfg.replan_every} steps; up to {route.time_limit_s:g} s simulated")
-    while (end_step < 0).any() and steps < max_steps:
-        tc = time.perf_counter()
-        ls, out = run(params, ls)
-        out = jax.device_get(out)
-        if compile_s is None:
-            compile_s = time.perf_counter() - tc
-        done = out["done"] & (out["episode"] == 0)
-        for w in np.flatnonzero(end_step < 0):
-            if done[:, w].any():
-                i = int(np.argmax(done[:, w]))
-                end_step[w] = steps + i
-                ends[_end_of(out, i, w)[0]] += 1
-        logs.append(out)
-        steps += chunk_steps
-        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {int((end_step >= 0).sum())}/{b} "
+    tc = [t0]
+
+    def progress(steps: int, out: dict, ended: list[tuple[int, int]]) -> None:
+        for w, i in ended:
+            ends[_end_of(out, i, w)[0]] += 1
+        ends["ended"] += len(ended)
+        now = time.perf_counter()
+        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {ends['ended']}/{b} "
             f"({ends['arrived']} at the goal, {ends['failure']} failed)  "
-            f"({time.perf_counter() - t0:.0f} s wall, {time.perf_counter() - tc:.1f} s this chunk)")
+            f"({now - t0:.0f} s wall, {now - tc[0]:.1f} s this chunk)")
+        tc[0] = now
+
+    ls, logs, end_step, steps, chunk_s = drive_first_episodes(lambda c: run(params, c), ls, b, max_steps, progress)
+    compile_s = chunk_s[0] if chunk_s else None
     cat = {k: np.concatenate([o[k] for o in logs]) for k in logs[0]}
     traces = []
     for w in range(b):

@@ -26,6 +26,7 @@ import numpy as np
 
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
+from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.paths import envs_dir
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
@@ -131,26 +132,30 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     pstate = jnp.zeros(len(routes))
     rgb0, depth0 = (np.asarray(a) for a in benv.render(state))
     frames = {"rgb": [rgb0[None]], "depth": [depth0[None]], "pose": [np.asarray(state.obs["pose"])[None]]}
-    end = [None] * len(routes)
     failed_at = [None] * len(routes)
-    t0, steps = time.perf_counter(), 0
+    t0 = time.perf_counter()
     max_steps = int(np.ceil(limit / cfg.control_dt))
-    while any(e is None for e in end) and steps < max_steps:
-        state, pstate, out = chunk(state, pstate)
-        out = jax.device_get(out)
+
+    def drive(carry):
+        state, pstate, out = chunk(*carry)
+        return (state, pstate), out
+
+    routes_done = [0]
+
+    def progress(steps: int, out: dict, ended: list[tuple[int, int]]) -> None:
         for k in ("rgb", "depth", "pose"):
             frames[k].append(out[k])
-        for w in range(len(routes)):
-            if end[w] is None and out["done"][:, w].any():
-                i = int(np.argmax(out["done"][:, w]))
-                end[w] = steps + i + 1  # index into frames (frame 0 is the start)
-                if out["failed"][i, w].any():
-                    failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
-                elif not out["arrived"][i, w]:
-                    failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
-        steps += chunk_steps
+        for w, i in ended:
+            if out["failed"][i, w].any():
+                failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
+            elif not out["arrived"][i, w]:
+                failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
+        routes_done[0] += len(ended)
         log(f"[goals] reference traversal {steps * cfg.control_dt:5.1f} s simulated, "
-            f"{sum(e is not None for e in end)}/{len(routes)} routes done, {time.perf_counter() - t0:.0f} s wall")
+            f"{routes_done[0]}/{len(routes)} routes done, {time.perf_counter() - t0:.0f} s wall")
+
+    _, _, end_step, _, _ = drive_first_episodes(drive, (state, pstate), len(routes), max_steps, progress)
+    end = [None if e < 0 else int(e) + 1 for e in end_step]  # index into frames (frame 0 is the start)
     cat = {k: np.concatenate(v) for k, v in frames.items()}
     out_sets = {}
     for w, name in enumerate(routes):
