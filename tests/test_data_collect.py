@@ -9,13 +9,16 @@ import json
 import numpy as np
 import pytest
 
+from feelwm_jax import geometry as geo
 from feelwm_jax.cli import main
 from feelwm_jax.data import collect as collect_mod
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import read_episode
-from feelwm_jax.schema import FAILURES
+from feelwm_jax.schema import FAILURES, PROPRIO_CHANNELS
 
-ARGS = ["collect", "--robot", "husky", "--world", "park", "--worlds", "2", "--seconds", "1"]
+CH = {n: i for i, n in enumerate(PROPRIO_CHANNELS)}
+
+ARGS = ["collect", "--robot", "husky", "--route", "park", "--worlds", "2", "--seconds", "1"]
 
 
 def _run(argv):
@@ -70,20 +73,38 @@ def test_collect_writes_finished_episodes_with_progress_and_summary(collected):
         assert rec.rgb.std() > 5 and 0 <= rec.depth.min() and rec.depth.max() <= 30.0 + 1e-3
 
 
-def test_read_back_matches_the_simulator(collected):
-    """Every channel the sim logged comes back from the file, ground speed recomputed from /odom + /imu."""
+def test_the_file_gives_back_what_the_collector_wrote(collected):
+    """Every channel the collector wrote comes back from the file, ground speed recomputed from /odom + /imu."""
     out, written, _, _ = collected
     for name, sim in written.items():
         back = read_episode(out / name)
         np.testing.assert_allclose(back.samples, sim.samples, atol=1e-5, rtol=1e-5)
-        np.testing.assert_allclose(back.samples[:, 20], sim.samples[:, 20], atol=1e-5)  # ground speed, exact def
+        g = CH["ground_speed"]
+        np.testing.assert_allclose(back.samples[:, g], sim.samples[:, g], atol=1e-5)  # ground speed, exact def
         np.testing.assert_allclose(back.positions, sim.positions, atol=1e-6)
         np.testing.assert_array_equal(back.actions, sim.actions)
         np.testing.assert_array_equal(back.rgb, sim.rgb)
         assert np.abs(back.depth - sim.depth).max() <= 0.5e-3 + 1e-6
         assert back.failures == [(k, pytest.approx(t)) for k, t in sim.failures]
-        # The odometry positions move as the integrated body velocity says (the log is one consistent stream).
-        assert np.isfinite(back.samples).all() and back.samples[:, 20].max() > 0.05
+        assert np.isfinite(back.samples).all() and back.samples[:, CH["ground_speed"]].max() > 0.05
+
+
+def test_odometry_moves_as_the_logged_velocity_says(collected):
+    """The simulator's streams agree with each other: the base positions (/odom) advance by the body-frame
+    velocity (/imu's velocimeter) rotated by the logged roll, pitch and yaw, sample by sample."""
+    out, _, _, _ = collected
+    for name in sorted(p.name for p in out.glob("*.mcap")):
+        rec = read_episode(out / name)
+        s = rec.samples.astype(np.float64)
+        q = geo.quat_from_rpy(s[:, [CH["roll"], CH["pitch"], CH["yaw"]]])
+        v_world = geo.rotate_body_to_world(q, s[:, [CH["vel_x"], CH["vel_y"], CH["vel_z"]]])
+        step = np.diff(rec.positions[:, :2], axis=0)  # m per 10 ms sample
+        predicted = 0.5 * (v_world[1:, :2] + v_world[:-1, :2]) * 0.01  # trapezoid over the sample interval
+        path = np.linalg.norm(step, axis=1).sum()
+        assert path > 0.05, name  # it drove
+        # The IMU sits 0.1 m above the base: body rotation adds a little velocity the base does not have.
+        assert np.linalg.norm(step.sum(0) - predicted.sum(0)) < 0.05 * path + 0.005, name
+        assert np.median(np.linalg.norm(step - predicted, axis=1)) < 2e-3, name
 
 
 def test_rerun_resumes_without_duplicating(collected):
@@ -108,12 +129,14 @@ def test_rerun_resumes_without_duplicating(collected):
     assert rc == 2 and "was collected with" in stderr and len(list(out.glob("*.mcap"))) == 3
 
 
-def test_refuses_unknown_world_and_robot(tmp_path):
-    rc, _, err = _run(["collect", "--world", "moon", "--episodes", "1", "--out", str(tmp_path)])
-    assert rc == 2 and "unknown world 'moon'" in err and "park" in err and "forest" in err
-    rc, _, err = _run(["collect", "--robot", "spot", "--world", "park", "--episodes", "1", "--out", str(tmp_path)])
+def test_refuses_unknown_route_and_robot(tmp_path):
+    rc, _, err = _run(["collect", "--route", "moon", "--episodes", "1", "--out", str(tmp_path)])
+    assert rc == 2 and "unknown route 'moon'" in err and "park" in err and "forest" in err
+    rc, _, err = _run(["collect", "--world", "moon", "--episodes", "1", "--out", str(tmp_path)])  # its old name
+    assert rc == 2 and "unknown route 'moon'" in err
+    rc, _, err = _run(["collect", "--robot", "spot", "--route", "park", "--episodes", "1", "--out", str(tmp_path)])
     assert rc == 2 and "unknown robot 'spot'" in err and "husky" in err
-    rc, _, err = _run(["collect", "--world", "park", "--episodes", "0", "--out", str(tmp_path)])
+    rc, _, err = _run(["collect", "--route", "park", "--episodes", "0", "--out", str(tmp_path)])
     assert rc == 2 and "--episodes must be positive" in err
 
 

@@ -55,14 +55,34 @@ def test_build_writes_arrays_manifest_and_lists_skipped(dataset):
     assert h == manifest["arrays"]["labels"]["sha256"]
 
 
-def test_targets_are_zscored_with_training_statistics(dataset):
-    out, manifest = dataset
-    arrays = open_arrays(out)
-    stats = manifest["target_stats"]
-    raw_roughness = 0.3 / np.sqrt(2)  # sigma of a 5 Hz sinusoid of amplitude 0.3 over whole periods
-    assert stats["mean"][0] == pytest.approx(raw_roughness, rel=1e-3)
-    valid = np.asarray(arrays["targets_valid"])
-    assert np.all(np.isfinite(arrays["targets"])) and valid.mean() > 0.9
+def test_targets_are_zscored_with_training_statistics(tmp_path):
+    """The stored targets are (raw - mean) / std, with mean and std from the training split only: episodes
+    whose acc_z sinusoids differ in amplitude give each a known roughness (amplitude / sqrt 2)."""
+    amplitudes = (0.1, 0.2, 0.4, 0.8, 1.6)
+    root = tmp_path / "episodes"
+    root.mkdir()
+    for i, a in enumerate(amplitudes):
+        rec = make_record(3.0, seed=i)
+        t = rec.sample_times
+        rec.samples[:, CH["acc_z"]] = 9.81 + a * np.sin(2 * np.pi * 5 * t)
+        write_episode(root / f"episode_{i:05d}.mcap", rec)
+    manifest = build_dataset(root, tmp_path / "ds", "patch_dct", encoder_options={"grid": 2, "dim": 16},
+                             val_fraction=0.4, log=lambda m: None)
+    arrays = open_arrays(tmp_path / "ds")
+    split = {e["name"]: e["split"] for e in manifest["episodes"]}
+    assert set(split.values()) == {"train", "val"}
+    raw = {name: amplitudes[int(name[-5:])] / np.sqrt(2) for name in split}
+    valid = np.asarray(arrays["targets_valid"]).reshape(-1) > 0
+    stored = np.asarray(arrays["targets"])[:, 0]
+    per_frame_raw = np.concatenate([np.full(e["frames"], raw[e["name"]]) for e in manifest["episodes"]])
+    train = np.concatenate([np.full(e["frames"], e["split"] == "train") for e in manifest["episodes"]])
+    mean, std = manifest["target_stats"]["mean"][0], manifest["target_stats"]["std"][0]
+    # The statistics are the training frames' own, not all frames'.
+    assert mean == pytest.approx(per_frame_raw[valid & train].mean(), rel=2e-3)
+    assert std == pytest.approx(per_frame_raw[valid & train].std(), rel=2e-2)
+    assert abs(per_frame_raw[valid].mean() - mean) > 0.05  # the held-out episodes would have moved it
+    # Every stored value, training and held out alike, is standardized with those statistics.
+    np.testing.assert_allclose(stored[valid], (per_frame_raw[valid] - mean) / std, atol=2e-2)
 
 
 def test_labels_mark_the_second_before_a_failure(dataset):

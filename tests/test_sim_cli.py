@@ -11,7 +11,7 @@ from feelwm_jax.cli import main
 
 def test_sim_writes_video_map_and_summary(tmp_path, capsys):
     out = tmp_path / "sim"
-    rc = main(["sim", "--world", "hill", "--worlds", "2", "--seconds", "1", "--out", str(out), "--video-worlds", "2"])
+    rc = main(["sim", "--route", "hill", "--worlds", "2", "--seconds", "1", "--out", str(out), "--video-worlds", "2"])
     assert rc == 0
     printed = capsys.readouterr()
     assert "failures in 2 worlds" in printed.out and "[sim]" in printed.err
@@ -27,11 +27,11 @@ def test_sim_writes_video_map_and_summary(tmp_path, capsys):
     assert img is not None and img.shape[1] > 1000
 
 
-def test_sim_refuses_unknown_world(tmp_path, capsys):
-    rc = main(["sim", "--world", "moon", "--out", str(tmp_path)])
+def test_sim_refuses_unknown_route(tmp_path, capsys):
+    rc = main(["sim", "--route", "moon", "--out", str(tmp_path)])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "unknown world 'moon'" in err and "forest" in err and "hill" in err
+    assert "unknown route 'moon'" in err and "forest" in err and "hill" in err
 
 
 def test_exploratory_actions_are_finite_and_within_limits():

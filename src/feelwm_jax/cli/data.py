@@ -143,8 +143,8 @@ def cmd_import_tartandrive(args) -> int:
 def cmd_collect(args) -> int:
 
     valid = ["all", *list_routes()]
-    if args.world not in valid:
-        raise UserError(f"unknown world {args.world!r}; valid: {', '.join(valid)}")
+    if args.route not in valid:
+        raise UserError(f"unknown route {args.route!r}; valid: {', '.join(valid)}")
     if args.robot not in ROBOTS:
         raise UserError(f"unknown robot {args.robot!r}; valid: {', '.join(ROBOTS)}")
     for name, v in (("--episodes", args.episodes), ("--seconds", args.seconds), ("--worlds", args.worlds),
@@ -152,7 +152,7 @@ def cmd_collect(args) -> int:
         if v <= 0:
             raise UserError(f"{name} must be positive, got {v}")
     try:
-        s = collect_mod.collect(args.out, args.episodes, args.seconds, world=args.world, robot=args.robot,
+        s = collect_mod.collect(args.out, args.episodes, args.seconds, route=args.route, robot=args.robot,
                                 num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds)
     except (collect_mod.CollectError, SpecError) as e:
         raise UserError(str(e)) from e
@@ -170,7 +170,8 @@ def cmd_collect(args) -> int:
 def _register_collect(add) -> None:
     c = add(('collect',))
     c.add_argument("--robot", default="husky")
-    c.add_argument("--world", default="all", help="route to start on (park, forest, hill) or all")
+    c.add_argument("--route", "--world", dest="route", default="all",
+                   help="route to start on (park, forest, hill) or all (--world: its old name)")
     c.add_argument("--episodes", type=int, required=True, help="stop when the folder holds this many episodes")
     c.add_argument("--seconds", type=float, default=30.0, help="time limit of one episode (s)")
     c.add_argument("--worlds", type=int, default=8, help="parallel worlds")

@@ -14,13 +14,13 @@ from feelwm_jax.sim.spec import SpecError
 def cmd_sim(args) -> int:
 
     valid = ["all", *list_routes()]
-    if args.world not in valid:
-        raise UserError(f"unknown world {args.world!r}; valid: {', '.join(valid)}")
+    if args.route not in valid:
+        raise UserError(f"unknown route {args.route!r}; valid: {', '.join(valid)}")
     for name, v in (("--worlds", args.worlds), ("--seconds", args.seconds)):
         if v <= 0:
             raise UserError(f"{name} must be positive, got {v}")
     try:
-        summary = run_sim_command(args.world, args.worlds, args.seconds, args.out, seed=args.seed,
+        summary = run_sim_command(args.route, args.worlds, args.seconds, args.out, seed=args.seed,
                                   video_worlds=args.video_worlds, episode_seconds=args.episode_seconds)
     except SpecError as e:
         raise UserError(str(e)) from e
@@ -44,7 +44,8 @@ def cmd_bench_sim(args) -> int:
 
 def register(add) -> None:
     s = add(('sim',))
-    s.add_argument("--world", default="forest", help="route to start on (park, forest, hill) or all")
+    s.add_argument("--route", "--world", dest="route", default="forest",
+                   help="route to start on (park, forest, hill) or all (--world: its old name)")
     s.add_argument("--worlds", type=int, default=8, help="parallel worlds")
     s.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     s.add_argument("--out", required=True, help="folder for sim.mp4, map.png, summary.json")

@@ -208,23 +208,24 @@ def _bar(done: int, total: int, width: int = 24) -> str:
     return "[" + "#" * k + "." * (width - k) + "]"
 
 
-def collect(out, episodes: int, seconds: float, world: str = "all", robot: str = "husky", num_worlds: int = 8,
+def collect(out, episodes: int, seconds: float, route: str = "all", robot: str = "husky", num_worlds: int = 8,
             seed: int = 0, chunk_seconds: float = 2.0, log=None) -> dict:
-    """Collect until ``out`` holds ``episodes`` complete episode files; returns the summary dict."""
+    """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
+    a random route of the map: "all"); returns the summary dict."""
 
     if log is None:
         log = _progress_printer()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    metas, stale = scan_folder(out, robot, world, seconds)
+    metas, stale = scan_folder(out, robot, route, seconds)
     existing = len(metas)
     rounds = [int(m.get("round", 0)) for m in metas.values()]
     rnd = max(rounds) + 1 if rounds else 0
     next_id = max(metas) + 1 if metas else 0
-    env_cfg = EnvConfig(start=world, episode_seconds=seconds, robot=robot)
+    env_cfg = EnvConfig(start=route, episode_seconds=seconds, robot=robot)
     base_meta = {
-        "robot": robot, "world": env_cfg.world, "start": world, "episode_seconds": f"{seconds:g}",
+        "robot": robot, "world": env_cfg.world, "start": route, "episode_seconds": f"{seconds:g}",
         "seed": str(seed), "round": str(rnd), "worlds": str(num_worlds), "policy": "explore",
         "policy_config": json.dumps(dataclasses.asdict(ExploreConfig())),
         "env_config": json.dumps(dataclasses.asdict(env_cfg)), "versions": json.dumps(versions()),
@@ -246,7 +247,7 @@ def collect(out, episodes: int, seconds: float, world: str = "all", robot: str =
         failures_seen = 0
         first_chunk_s, write_s = None, 0.0
         log(f"[collect] {existing}/{episodes} episodes in {out} (round {rnd}, seed {seed}); "
-            f"{num_worlds} worlds, {seconds:g} s episodes on {world}; the first chunk compiles", final=True)
+            f"{num_worlds} worlds, {seconds:g} s episodes on {route}; the first chunk compiles", final=True)
         while existing + len(new_metas) < episodes:
             tc = time.perf_counter()
             state, pstate, lg = chunk(state, pstate)

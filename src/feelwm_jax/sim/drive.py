@@ -114,12 +114,12 @@ def write_video(frames: np.ndarray, path, fps: float, scale: int = 4, labels=Non
     return path
 
 
-def run_sim_command(world: str, num_worlds: int, seconds: float, out: str, seed: int = 0, video_worlds: int = 4,
+def run_sim_command(route: str, num_worlds: int, seconds: float, out: str, seed: int = 0, video_worlds: int = 4,
                     episode_seconds: float = 30.0) -> dict:
     """``feelwm sim``: drive, then write sim.mp4, map.png and summary.json into ``out``."""
 
     log = lambda msg: print(msg, file=sys.stderr, flush=True)
-    cfg = EnvConfig(start=world, episode_seconds=episode_seconds)
+    cfg = EnvConfig(start=route, episode_seconds=episode_seconds)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     video_worlds = min(video_worlds, num_worlds)
@@ -137,10 +137,10 @@ def run_sim_command(world: str, num_worlds: int, seconds: float, out: str, seed:
     files["map"] = str(save_map_png(env_world.terrain, out_dir / "map.png", routes=list(env_world.routes.values()),
                                     trajectories=trajectories,
                                     failures=[(k, x, y) for k, _, _, _, x, y in res.failures],
-                                    title=f"feelwm sim --world {world}: {num_worlds} worlds x {seconds:.0f} s"))
+                                    title=f"feelwm sim --route {route}: {num_worlds} worlds x {seconds:.0f} s"))
     counts = {k: sum(1 for f in res.failures if f[0] == k) for k in FAILURES}
     summary = {
-        "world": world, "worlds": num_worlds, "sim_seconds": res.sim_seconds, "wall_s": round(res.wall_s, 1),
+        "route": route, "worlds": num_worlds, "sim_seconds": res.sim_seconds, "wall_s": round(res.wall_s, 1),
         "first_chunk_s": round(res.compile_s, 1), "episodes_ended": res.episodes_done, "timeouts": res.timeouts,
         "arrived": res.arrivals,
         "failures": counts, "failures_per_robot_minute": round(len(res.failures) / (num_worlds * seconds / 60), 3),
