@@ -119,7 +119,7 @@ def loop_checks() -> dict:
                Method("oracle", "oracle")]
     goal_tokens = jax.random.normal(jax.random.key(3), (b, goal_xy.shape[1], 4, 16))
     loop = ClosedLoop(benv, enc, methods, (2, 2, 2, 2), pcfg, LoopConfig(), goal_tokens, goal_xy,
-                      jnp.full(b, goal_xy.shape[1]), stats)
+                      jnp.full(b, goal_xy.shape[1]), stats, goal_route=np.arange(b))
     state = benv.reset_keys(jax.random.key(0))
     ls0 = loop.init(state, jax.random.key(1))
     run1 = loop.make_run(steps)

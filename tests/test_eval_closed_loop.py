@@ -36,12 +36,13 @@ def loop_run():
     state = benv.reset_keys(jax.random.key(0))
     methods = [Method("wm", "model", mcfg, 1.0), Method("ref", "reference"), Method("straight", "straight"),
                Method("oracle", "oracle")]
+    each = np.arange(B)  # one goal table per world (its start view as every goal)
     probe = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)),
-                       goal_xy, n_goals, stats)
+                       goal_xy, n_goals, stats, goal_route=each)
     ls0 = probe.init(state, jax.random.key(1))
     goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
     loop = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats,
-                      video_worlds=(0, 3))
+                      video_worlds=(0, 3), goal_route=each)
     params = (params, None, None, None)
     ls, log = loop.make_run(STEPS)(params, ls0)
     return loop, params, ls0, ls, jax.device_get(log), route

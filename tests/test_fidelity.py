@@ -100,11 +100,11 @@ def park_candidates():
     state = BatchedEnv(env).reset_at(jax.random.split(jax.random.key(0), n), jnp.asarray(starts),
                                      jnp.zeros(n, jnp.int32))
     enc = encoders.load("patch_dct", grid=2, dim=16)
-    zeros = np.zeros((n, 1) + (4, 16), np.float32)
+    zeros = np.zeros((1, 1) + (4, 16), np.float32)  # one route: its last goal
     stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
     pcfg = plan.PlannerConfig(num_candidates=k, elite_fraction=0.5)
     loop = ClosedLoop(BatchedEnv(env), enc, [Method("ref", "reference")], [n], pcfg, LoopConfig(), zeros,
-                      np.asarray([[route.goals[-1]]] * n, np.float32), np.ones(n), stats, context_frames=2)
+                      np.asarray([[route.goals[-1]]], np.float32), np.ones(1), stats, context_frames=2)
     ls = loop.init(state, jax.random.key(1))
     ls, _ = loop.make_run(20)((None,), ls)
     physics = RoughTerrainEnv(cfg, num_worlds=n * k, world=world)

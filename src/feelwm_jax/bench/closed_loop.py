@@ -67,10 +67,13 @@ def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: st
     methods = [Method("wm", "model", mcfg, 1.0)]
     state = benv.reset_keys(jax.random.key(0))
     zeros = jnp.zeros((worlds, goal_xy.shape[1], mcfg.num_tokens, mcfg.token_dim))
-    probe = ClosedLoop(benv, enc, methods, (worlds,), pcfg, LoopConfig(), zeros, goal_xy, n_goals, stats)
+    each = np.arange(worlds)  # one goal table per world: its own start view
+    probe = ClosedLoop(benv, enc, methods, (worlds,), pcfg, LoopConfig(), zeros, goal_xy, n_goals, stats,
+                       goal_route=each)
     ls0 = jax.jit(probe.init)(state, jax.random.key(1))
     goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
-    loop = ClosedLoop(benv, enc, methods, (worlds,), pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats)
+    loop = ClosedLoop(benv, enc, methods, (worlds,), pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats,
+                      goal_route=each)
     jax.block_until_ready(ls0)
     return env, enc, loop, (params,), ls0, mcfg, pcfg
 

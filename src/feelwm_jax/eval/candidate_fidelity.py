@@ -167,8 +167,7 @@ class _Route:
         g = len(goals.xy)
         loop_pcfg = pcfg if driver.kind != "model" else dataclasses.replace(pcfg, iterations=cfg.driver_iterations)
         self.loop = ClosedLoop(benv, encoder, [driver], [cfg.worlds], loop_pcfg,
-                               LoopConfig(), np.broadcast_to(tokens, (cfg.worlds,) + tokens.shape),
-                               np.broadcast_to(goals.xy, (cfg.worlds, g, 2)), np.full(cfg.worlds, g), proprio_stats,
+                               LoopConfig(), tokens[None], goals.xy[None], [g], proprio_stats,
                                context_frames=context_frames)
         self.run = self.loop.make_run(int(round(cfg.snapshot_every_s / ecfg.control_dt)))
         nk = cfg.worlds * pcfg.num_candidates
@@ -183,7 +182,7 @@ class _Route:
 
     def _true_similarity(self, ls: LoopState, actions):
         """True endpoint similarity [n, K] of candidates ``actions`` [n, K, H, 4] (views only, no physics)."""
-        goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        goal = self.loop.current_goal_tokens(ls.goal_index)
         views = endpoint_views(self.views, self.encoder, pose3(ls.env.obs["pose"]), actions)
         return jax.vmap(lambda f, g: similarity.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
 
@@ -202,7 +201,7 @@ def _predictor(loop: ClosedLoop, mcfg, pcfg):
     def predict(params, ls: LoopState, actions):
         ctx = loop.model_contexts(params, mcfg, ls)
         out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
-        goal = loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        goal = loop.current_goal_tokens(ls.goal_index)
         sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
         risk = None if out.risk is None else jnp.mean(out.risk, -1)
         return sim, risk

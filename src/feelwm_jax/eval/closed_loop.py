@@ -150,7 +150,9 @@ class ClosedLoop:
     """Bind an env (B worlds), a frozen encoder and the compared methods; ``init``, ``step``, ``make_run``.
 
     methods / worlds: which method drives how many worlds (contiguous blocks, in order; sum = B).
-    goals: tokens [B, G, N, E] and positions [B, G, 2] per world (padded; ``n_goals`` [B] real ones).
+    goals: per route, tokens [R, G, N, E] and positions [R, G, 2] (padded; ``n_goals`` [R] real ones), and
+    ``goal_route`` [B]: the route each world follows (default: every world route 0, R = 1). The tables are
+    stored once per route, not copied per world.
     proprio_stats: (mean [C], std [C]) the models were trained with (the dataset manifest's).
     video_worlds: worlds whose camera frames go into the log (``rgb`` [steps, K, H, W, 3]).
     context_frames: frames of context to keep when no model method sets it (default 1).
@@ -162,7 +164,8 @@ class ClosedLoop:
 
     def __init__(self, benv: BatchedEnv, encoder, methods: Sequence[Method], worlds: Sequence[int],
                  planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals,
-                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None, mesh=None):
+                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None, mesh=None,
+                 goal_route=None):
         dt = benv.env.cfg.control_dt
         if len(methods) != len(worlds) or sum(worlds) != benv.num_worlds or min(worlds) < 1:
             raise ValueError(f"worlds per method {tuple(worlds)} must be positive and sum to the env's "
@@ -185,7 +188,17 @@ class ClosedLoop:
         self.planned = jnp.asarray(np.repeat([m.kind in PLANNED for m in methods], self.worlds))
         self.pcfg, self.cfg = planner_cfg, loop_cfg
         self.goal_tokens, self.goal_xy = jnp.asarray(goal_tokens), jnp.asarray(goal_xy)
-        self.n_goals = jnp.asarray(n_goals, jnp.int32)
+        self.n_goals = jnp.asarray(n_goals, jnp.int32).reshape(-1)
+        r = self.goal_tokens.shape[0]
+        if self.goal_tokens.ndim != 4 or self.goal_xy.shape[:2] != self.goal_tokens.shape[:2] or \
+                self.n_goals.shape != (r,):
+            raise ValueError(f"goals per route: tokens [R, G, N, E], positions [R, G, 2], counts [R]; got "
+                             f"{self.goal_tokens.shape}, {self.goal_xy.shape}, {self.n_goals.shape}")
+        route = np.zeros(benv.num_worlds, np.int32) if goal_route is None else np.asarray(goal_route, np.int32)
+        if route.shape != (benv.num_worlds,) or route.min() < 0 or route.max() >= r:
+            raise ValueError(f"goal_route must give each of the {benv.num_worlds} worlds one of the {r} goal "
+                             f"routes, got {route.tolist()}")
+        self.goal_route = jnp.asarray(route)
         self.prop_mean = jnp.asarray(proprio_stats[0], jnp.float32)
         self.prop_std = jnp.asarray(proprio_stats[1], jnp.float32)
         self.planners = tuple(
@@ -202,6 +215,10 @@ class ClosedLoop:
         speed = planner_cfg.rate_high[0] if loop_cfg.straight_speed is None else loop_cfg.straight_speed
         self.straight_speed = float(speed)
         self.mesh = self._fit(mesh)
+
+    def current_goal_tokens(self, goal_index, sl: slice = slice(None)):
+        """The goal image tokens [n, N, E] worlds ``sl`` follow now (``goal_index`` [n]: theirs)."""
+        return self.goal_tokens[self.goal_route[sl], goal_index]
 
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
@@ -246,7 +263,7 @@ class ClosedLoop:
         m, sl = self.methods[i], self.slices[i]
         ctx = self.model_contexts(params, m.model_cfg, ls, sl)
         n = self.worlds[i]
-        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        goal = self.current_goal_tokens(ls.goal_index[sl], sl)
         result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm[sl])
         return result.rates
 
@@ -255,7 +272,7 @@ class ClosedLoop:
 
     def _replan_oracle(self, i: int, ls: LoopState, key, warm):
         sl, n = self.slices[i], self.worlds[i]
-        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        goal = self.current_goal_tokens(ls.goal_index[sl], sl)
         pose = pose3(ls.env.obs["pose"][sl])
         result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg,
                                      warm[sl])
@@ -285,7 +302,7 @@ class ClosedLoop:
             v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(self.straight_speed), env.cfg.control)
             return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
-        targets = self.goal_xy[jnp.arange(self.benv.num_worlds), goal_index]
+        targets = self.goal_xy[self.goal_route, goal_index]
         return ref, jax.vmap(straight)(state, targets)
 
     def step(self, params, ls: LoopState):
@@ -345,7 +362,7 @@ class ClosedLoop:
         xy_yaw = pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
                                                                 self.cfg.pass_corridor))(
-            ls.goal_index, xy_yaw[:, :2], self.goal_xy, self.n_goals)
+            ls.goal_index, xy_yaw[:, :2], self.goal_xy[self.goal_route], self.n_goals[self.goal_route])
         ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, xy_yaw),
                        goal_index, rates, plan_step + 1, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],

@@ -130,8 +130,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     g = len(goals.xy)
     video = [] if video_episode is None else [m * episodes + video_episode for m in range(len(methods))]
     loop = ClosedLoop(benv, encoder, methods, [episodes] * len(methods), planner_cfg, loop_cfg,
-                      np.broadcast_to(tokens, (b,) + tokens.shape), np.broadcast_to(goals.xy, (b, g, 2)),
-                      np.full(b, g), proprio_stats, video_worlds=video, mesh=mesh)
+                      tokens[None], goals.xy[None], [g], proprio_stats, video_worlds=video, mesh=mesh)
     if mesh is not None:
         state = parallel.replicate(state, mesh)  # the physics state lives whole on every device
     ls = loop.init(state, jax.random.key(seed + 1))
