@@ -81,7 +81,6 @@ def unflatten(template, flat: dict[str, np.ndarray], source: str = "checkpoint")
 def _versions() -> dict[str, str]:
     import optax
 
-
     return {"feelwm_jax": __version__, "jax": jax.__version__, "optax": optax.__version__}
 
 

@@ -53,7 +53,6 @@ def _setup(worlds: int, preset: str, candidates: int, iterations: int, route: st
     import jax
     import jax.numpy as jnp
 
-
     c = len(PROPRIO_CHANNELS)
     mcfg = dataclasses.replace(get_preset(preset).model, proprio_channels=c)
     params = model.init_params(jax.random.key(0), mcfg)
@@ -82,7 +81,6 @@ def _bench_worlds(worlds: int, steps: int, reps: int, part_reps: int, preset: st
                   iterations: int, mesh=None) -> dict:
     import jax
     import jax.numpy as jnp
-
 
     t_start = time.perf_counter()
     progress(f"[closed-loop] {worlds} worlds: building the env, encoder and loop (first frame rendered)")

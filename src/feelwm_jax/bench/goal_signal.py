@@ -436,7 +436,6 @@ def _summary(row: dict) -> str:
 
 
 def _fitted_pca(kind: str, grid: int, dim: int, views: list[RouteViews], tmpdir) -> object:
-
     rgb = np.concatenate([v.end_rgb.reshape(-1, *v.end_rgb.shape[-3:]) for v in views])
     depth = np.concatenate([v.end_depth.reshape(-1, *v.end_depth.shape[-2:]) for v in views])
     cfg = patch.PatchConfig(kind=kind, image_size=rgb.shape[1], grid=grid, dim=dim)
@@ -454,7 +453,6 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
     routes of terrain seed ``eval_seed`` (module docstring); fitted PCAs are fitted on views of
     ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder)."""
     import tempfile
-
 
     cfg = cfg or GoalSignalConfig.from_planner(plan_mod.PlannerConfig())
     env_cfg = dataclasses.replace(env_cfg or EnvConfig(), terrain_seed=eval_seed)
@@ -521,7 +519,6 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     (the shipped encoder: False)."""
     import hashlib
     import json
-
 
     conv_cfg, fit_cfg = conv_cfg or conv.ConvConfig(), fit_cfg or conv.FitConfig()
     env_cfg = env_cfg or EnvConfig()

@@ -126,7 +126,6 @@ def _planner_inputs(cfg: ModelConfig, envs: int, seed: int = 0):
 
 
 def _time_planner(cfg: ModelConfig, pcfg, envs: int, reps: int, fast: bool = True) -> dict:
-
     params, ctx, goals, keys, _ = _planner_inputs(cfg, envs)
     planner = planner_model.make_batched_planner(cfg, pcfg, fast=fast)
     timing = time_compiled(planner, (params, ctx, goals, keys, jnp.float32(1.0)), reps)

@@ -56,7 +56,6 @@ def _raw_mjx_scan(model, n_phys: int):
 
 
 def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl: str, with_c: bool) -> dict:
-
     progress(f"[bench sim] {w} worlds: building the env")
     env = RoughTerrainEnv(EnvConfig(impl=impl), num_worlds=w)
     benv = BatchedEnv(env)

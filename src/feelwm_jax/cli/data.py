@@ -18,7 +18,6 @@ from feelwm_jax.sim.world import ROBOTS
 
 
 def cmd_build_dataset(args) -> int:
-
     if (args.hazard_target is None) != (args.hazard_threshold is None):
         raise UserError("--hazard-target and --hazard-threshold go together")
     options = {}
@@ -40,7 +39,6 @@ def cmd_build_dataset(args) -> int:
 
 
 def _register_build_dataset(add) -> None:
-
     b = add(('build-dataset',))
     b.add_argument("episodes", help="folder of *.mcap episodes (feelwm collect)")
     b.add_argument("--encoder", required=True, help="frozen encoder (see feelwm encode --help)")
@@ -59,8 +57,6 @@ def _register_build_dataset(add) -> None:
 
 
 def cmd_import_ros(args) -> int:
-
-
     try:
         if args.mapping:
             topics = TopicMap.from_file(args.mapping)
@@ -114,7 +110,6 @@ def _report_import(args, summary: dict) -> int:
 
 
 def _import_config(args):
-
     return ImportConfig(max_gap_s=args.max_gap, min_episode_s=args.min_seconds, image_size=args.image_size,
                         robot=args.robot)
 
@@ -128,8 +123,6 @@ def _grid_options(p, robot: str) -> None:
 
 
 def cmd_import_tartandrive(args) -> int:
-
-
     try:
         cfg = _import_config(args)
         missing = [p for p in args.runs if not Path(p).is_dir()]
@@ -141,7 +134,6 @@ def cmd_import_tartandrive(args) -> int:
     return _report_import(args, summary)
 
 def cmd_collect(args) -> int:
-
     valid = ["all", *list_routes()]
     if args.route not in valid:
         raise UserError(f"unknown route {args.route!r}; valid: {', '.join(valid)}")

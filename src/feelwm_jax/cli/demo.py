@@ -20,6 +20,7 @@ from feelwm_jax.config import get_preset
 from feelwm_jax.data.collect import collect
 from feelwm_jax.data.dataset import build_dataset
 from feelwm_jax.eval import pipeline, say
+from feelwm_jax.eval.goals import GOAL_SPACING_M
 from feelwm_jax.eval.report import format_table
 from feelwm_jax.sim.routes import load_route, section
 
@@ -39,12 +40,11 @@ class DemoConfig:
     episodes: int = 2  # per method
     candidates: int = 16
     iterations: int = 1
-    goal_spacing_m: float = 5.0  # eval.goals.GOAL_SPACING_M
+    goal_spacing_m: float = GOAL_SPACING_M
     seed: int = 0
 
 
 def run_demo(cfg: DemoConfig, log=say) -> dict:
-
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))

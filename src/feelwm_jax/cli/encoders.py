@@ -103,8 +103,6 @@ def _fit(args) -> None:
 
 
 def cmd_encode(args) -> int:
-
-
     try:
         if args.encoder not in encoders.NAMES:
             raise ValueError(f"unknown encoder {args.encoder!r}; choose one of: {', '.join(encoders.NAMES)}")
@@ -132,7 +130,6 @@ def cmd_encode(args) -> int:
 
 
 def cmd_bench_encoders(args) -> int:
-
     result = bench_encoders(dino_archs=args.dino, dino_sizes=args.dino_sizes, dino_batch=args.dino_batch,
                             patch_batches=args.patch_batches, iters=args.iters, ranking_routes=args.ranking_routes,
                             throughput=not args.ranking_only, rendered=args.rendered)

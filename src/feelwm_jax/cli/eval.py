@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import dataclasses
-import dataclasses as dc
 import json
 import math
 import sys
@@ -23,6 +22,7 @@ from feelwm_jax.encoders import conv
 from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
 from feelwm_jax.eval.fidelity_report import evaluate_fidelity
+from feelwm_jax.eval.goals import GOAL_SPACING_M
 from feelwm_jax.eval.models import load_model
 from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_queries
 from feelwm_jax.eval.physical import evaluate_physical
@@ -31,12 +31,8 @@ from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
 from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import load_route, section
 
-GOAL_SPACING_M = 5.0  # = eval.goals.GOAL_SPACING_M (kept here so that building the parser imports nothing heavy)
-
 
 def cmd_eval_closed_loop(args) -> int:
-
-
     if args.episodes < 1:
         raise UserError("--episodes must be >= 1")
     if not args.ckpt and not args.controllers:
@@ -99,7 +95,6 @@ def _checkpoint_label(path) -> str:
 
 
 def cmd_eval_fidelity(args) -> int:
-
     try:
         ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
                                           snapshot_every_s=args.snapshot_every, seed=args.seed + 1,
@@ -127,7 +122,6 @@ def cmd_eval_fidelity(args) -> int:
 
 
 def cmd_eval_physical(args) -> int:
-
     try:
         if args.batches < 1 or args.batch_size < 1:
             raise ValueError("--batches and --batch-size must be >= 1")
@@ -149,8 +143,6 @@ def cmd_eval_physical(args) -> int:
 
 
 def cmd_eval_open_loop(args) -> int:
-
-
     try:
         models = {}
         for c in args.ckpt:
@@ -174,7 +166,7 @@ def cmd_eval_open_loop(args) -> int:
                                    tuple(args.step_durations) if args.step_durations else None)
             qfile.parent.mkdir(parents=True, exist_ok=True)
             qfile.write_text(json.dumps(queries, indent=1))
-        pcfg = dc.replace(plan.PlannerConfig(), num_candidates=args.candidates, iterations=args.iterations,
+        pcfg = dataclasses.replace(plan.PlannerConfig(), num_candidates=args.candidates, iterations=args.iterations,
                           step_durations_s=tuple(queries["step_durations_s"]))
         result = evaluate_open_loop(models, dataset, queries, args.out, pcfg, args.lambda_fail, args.seed)
     except (FileNotFoundError, ValueError) as e:
@@ -186,7 +178,6 @@ def cmd_eval_open_loop(args) -> int:
 
 
 def cmd_bench_goal_signal(args) -> int:
-
     cfg = GoalSignalConfig.from_planner(plan.PlannerConfig(), point_spacing_m=args.point_spacing,
                                         perturbations=args.perturbations, seed=args.seed)
     result = bench_goal_signal(args.encoders, tuple(args.grids), args.dim, tuple(args.objectives), tuple(args.route),
@@ -203,7 +194,6 @@ def cmd_bench_goal_signal(args) -> int:
 
 
 def cmd_fit_encoder(args) -> int:
-
     if args.steps < 1 or args.repeats < 1 or not args.seeds:
         raise UserError("--steps and --repeats must be >= 1 and --seeds non-empty")
     if 0 in args.seeds:
@@ -267,7 +257,6 @@ def worlds_mesh(args):
     runs in one process: several devices of one host are fine, several processes are refused (tried on
     this CPU with two processes: the second process's world reset failed on an array spanning both
     processes that reached the compiled reset as a constant; README, "Beyond one device")."""
-
 
     try:
         mesh = parallel.mesh_for(args.devices, parallel.WORLDS, args.distributed)

@@ -12,7 +12,6 @@ from feelwm_jax.sim.spec import SpecError
 
 
 def cmd_sim(args) -> int:
-
     valid = ["all", *list_routes()]
     if args.route not in valid:
         raise UserError(f"unknown route {args.route!r}; valid: {', '.join(valid)}")
@@ -35,7 +34,6 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bench_sim(args) -> int:
-
     result = bench_sim(tuple(args.worlds), control_steps=args.control_steps, reps=args.reps, impl=args.impl,
                        with_c=not args.no_c)
     print(json.dumps(result, indent=None if args.json else 2))

@@ -39,7 +39,6 @@ def build_config(args):
 
 
 def cmd_train(args) -> int:
-
     try:
         mesh = parallel.mesh_for(args.devices, parallel.DATA, args.distributed)
     except ValueError as err:
@@ -61,8 +60,6 @@ def cmd_train(args) -> int:
 
 
 def cmd_config(args) -> int:
-
-
     cfg = get_preset(args.preset)
     cfg = dataclasses.replace(cfg, model=cfg.model.with_variant(args.variant))
     shapes = jax.eval_shape(lambda: model.init_params(jax.random.key(0), cfg.model))
@@ -72,7 +69,6 @@ def cmd_config(args) -> int:
 
 
 def cmd_bench(args) -> int:
-
     if args.bench == "train-step":
         try:
             result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters,

@@ -78,7 +78,6 @@ def _frames(run: Path, size: int):
     """(times [F], RGB frames [F, size, size, 3]) from ``image_left_color.tar`` or the extracted folder."""
     import cv2
 
-
     class _Png:  # decode_image's CompressedImage input
         format = "png"
 

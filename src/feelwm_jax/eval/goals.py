@@ -86,7 +86,6 @@ def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float)
     import hashlib
     import json
 
-
     spec, _ = load_world_spec(env_cfg.world)
     robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
     payload = json.dumps({"world": spec, "goals": route.goals, "reference": route.reference,

@@ -109,7 +109,6 @@ class QueryInputs:
 
 
 def query_inputs(dataset, queries: dict) -> QueryInputs:
-
     manifest = load_manifest(dataset)
     a = open_arrays(dataset, manifest)
     t = queries["context_frames"]

@@ -207,7 +207,6 @@ def rolling_std(x, window: int) -> np.ndarray:
 
 
 def _route_of(r):
-
     if getattr(r, "route_spec", None) is not None:
         return r.route_spec
     try:

@@ -153,7 +153,6 @@ def flat_ground_model():
     """The ANYmal-C-class model on a 100 m flat plane (C MuJoCo)."""
     import mujoco
 
-
     spec = mujoco.MjSpec.from_file(str(envs_dir() / "robots" / "anymal.xml"))
     floor = spec.worldbody.add_geom()
     floor.type, floor.size, floor.contype, floor.conaffinity = mujoco.mjtGeom.mjGEOM_PLANE, [50, 50, 0.1], 1, 1
