@@ -144,8 +144,11 @@ def test_a_damaged_checkpoint_is_found_and_skipped(tiny_train, tmp_path):
         assert checkpoint.latest_intact_checkpoint(tmp_path).name == "step_00000002"
     assert checkpoint.latest_checkpoint(tmp_path).name == "step_00000003"  # still there, still counted
     (tmp_path / "step_00000002" / "state.safetensors").unlink()
-    with pytest.warns(UserWarning, match="state.safetensors is missing"):
+    with pytest.warns(UserWarning) as warned:  # one warning per skipped checkpoint, newest first
         assert checkpoint.latest_intact_checkpoint(tmp_path).name == "step_00000001"
+    messages = [str(w.message) for w in warned]
+    assert len(messages) == 2 and "step_00000003 is damaged" in messages[0]
+    assert "step_00000002 is damaged: state.safetensors is missing" in messages[1]
 
     # Checkpoints from before the hash was recorded are checked by reading them.
     meta = json.loads((newest.parent / "meta.json").read_text())
