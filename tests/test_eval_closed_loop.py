@@ -14,7 +14,8 @@ from feelwm_jax import encoders, model, plan
 from feelwm_jax.config import get_preset
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 B, STEPS = 5, 6
 WORLDS = (2, 1, 1, 1)  # model, reference follower, straight to goal, true-view oracle
@@ -35,12 +36,13 @@ def loop_run():
     state = benv.reset_keys(jax.random.key(0))
     methods = [Method("wm", "model", mcfg, 1.0), Method("ref", "reference"), Method("straight", "straight"),
                Method("oracle", "oracle")]
+    each = np.arange(B)  # one goal table per world (its start view as every goal)
     probe = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), jnp.zeros((B, goal_xy.shape[1], 4, 16)),
-                       goal_xy, n_goals, stats)
+                       goal_xy, n_goals, stats, goal_route=each)
     ls0 = probe.init(state, jax.random.key(1))
     goal_tokens = jnp.repeat(ls0.tokens[:, -1:], goal_xy.shape[1], axis=1)  # the start view as every goal
     loop = ClosedLoop(benv, enc, methods, WORLDS, pcfg, LoopConfig(), goal_tokens, goal_xy, n_goals, stats,
-                      video_worlds=(0, 3))
+                      video_worlds=(0, 3), goal_route=each)
     params = (params, None, None, None)
     ls, log = loop.make_run(STEPS)(params, ls0)
     return loop, params, ls0, ls, jax.device_get(log), route
@@ -112,7 +114,7 @@ def _pursuit_action(line, pose, lookahead, speed, cfg):
     s = min(cum[k] + t[k] * seg_len[k] + lookahead, cum[-1])
     j = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
     target = line[j] + (s - cum[j]) / seg_len[j] * seg[j]
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     v, om = ctl.pursue_point(f32(pose[:2]), f32(pose[5]), f32(target), f32(speed), cfg.control)
     return np.asarray(ctl.twist_to_pose_change(v, om, f32(cfg.control_dt)))
 
@@ -125,7 +127,7 @@ def test_reference_controllers_pursue_their_lines(loop_run):
     ref_w, straight_w = WORLDS[0], WORLDS[0] + 1
     # From the pose before each step: the follower pursues the safe reference line at the baseline speed;
     # straight-to-goal heads for the current goal's position at the planner's top speed.
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     for i in range(1, STEPS):
         pose = log["pose"][i - 1, ref_w].astype(np.float64)
         expect = _pursuit_action(route.reference, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)

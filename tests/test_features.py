@@ -6,11 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from feelwm_jax import features
+from feelwm_jax.data import features
+from feelwm_jax.schema import PROPRIO_CHANNELS
 
 RATE = 100.0  # Hz
 R = 0.165  # m, wheel radius
-CH = {name: i for i, name in enumerate(features._PROPRIO_CHANNELS)}
+CH = {name: i for i, name in enumerate(PROPRIO_CHANNELS)}
 WHEELS = ("wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr")
 
 
@@ -24,13 +25,6 @@ def make_samples(num: int = 400, **channels) -> np.ndarray:
 
 def t_of(num: int = 400) -> np.ndarray:
     return np.arange(num) / RATE
-
-
-def test_channel_order_matches_the_simulator():
-    from feelwm_jax.sim.env import PROPRIO_CHANNELS
-
-    assert features._PROPRIO_CHANNELS == PROPRIO_CHANNELS
-    assert len(features.TARGET_NAMES) == 4
 
 
 def test_roughness_of_a_sinusoid():
@@ -171,13 +165,10 @@ def test_matches_a_per_window_loop_on_random_data():
         np.testing.assert_allclose(targets[k], reference_targets(s, centers[k], 40, 0.2), rtol=1e-5, atol=1e-6)
 
 
-def test_long_series_is_fast_and_exact_across_chunks():
-    import time
-
+def test_long_series_is_exact_across_chunks():
+    """(Its speed is measured by benchmarks/features.py, not asserted here.)"""
     s = random_samples(100_000, 3)
-    start = time.perf_counter()
     targets, valid = features.window_targets(s, np.arange(100_000))
-    assert time.perf_counter() - start < 2.0
     assert valid.sum() == 100_000 - 49 and targets.shape == (100_000, 4)
     for c in (25, 4120, 4121, 50_003, 99_975):  # the first rows of later chunks, and the last valid window
         np.testing.assert_allclose(targets[c], reference_targets(s, c, 50, R), rtol=1e-5, atol=1e-6)

@@ -6,13 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from feelwm_jax import encoders, plan
+from feelwm_jax import encoders, plan, similarity
 from feelwm_jax.eval import candidate_fidelity as cf
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
-from feelwm_jax.metrics import ranks, roc_auc, spearman
-from feelwm_jax.sim.env import PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import load_route, section
 from feelwm_jax.sim.world import build_world, with_routes
+from feelwm_jax.stats import ranks, roc_auc, spearman
 
 
 def test_spearman_and_ranks():
@@ -52,7 +53,7 @@ def test_ranking_summary_on_toy_rollouts():
 
     def predicted(kind):
         fn = _toy_rollout(kind)
-        return np.stack([np.asarray(plan.goal_score(fn(jax.random.key(i), a).final_tokens, goal))
+        return np.stack([np.asarray(similarity.goal_score(fn(jax.random.key(i), a).final_tokens, goal))
                          for i, a in enumerate(actions)])
 
     known = cf.ranking_summary(predicted("known"), true)
@@ -99,11 +100,11 @@ def park_candidates():
     state = BatchedEnv(env).reset_at(jax.random.split(jax.random.key(0), n), jnp.asarray(starts),
                                      jnp.zeros(n, jnp.int32))
     enc = encoders.load("patch_dct", grid=2, dim=16)
-    zeros = np.zeros((n, 1) + (4, 16), np.float32)
+    zeros = np.zeros((1, 1) + (4, 16), np.float32)  # one route: its last goal
     stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
     pcfg = plan.PlannerConfig(num_candidates=k, elite_fraction=0.5)
     loop = ClosedLoop(BatchedEnv(env), enc, [Method("ref", "reference")], [n], pcfg, LoopConfig(), zeros,
-                      np.asarray([[route.goals[-1]]] * n, np.float32), np.ones(n), stats, context_frames=2)
+                      np.asarray([[route.goals[-1]]], np.float32), np.ones(1), stats, context_frames=2)
     ls = loop.init(state, jax.random.key(1))
     ls, _ = loop.make_run(20)((None,), ls)
     physics = RoughTerrainEnv(cfg, num_worlds=n * k, world=world)

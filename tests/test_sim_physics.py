@@ -11,8 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from feelwm_jax.schema import FAILURES, PROPRIO_CHANNELS
 from feelwm_jax.sim import control as ctl
-from feelwm_jax.sim.env import FAILURES, PROPRIO_CHANNELS, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 
 DT = 0.01
 T_STEPS = 80  # control steps (8 s)
@@ -223,7 +224,7 @@ def test_camera_sees_the_painted_ditch_where_the_terrain_has_it(batch_env):
     h, w = env.cfg.camera_size
     assert rgb.shape == (len(NAMES), h, w, 3) and rgb.dtype == np.uint8
     assert depth.shape == (len(NAMES), h, w) and np.all(depth >= 0)
-    ground = lambda img: img[h // 2 + 4:, w // 4: 3 * w // 4].astype(float)  # noqa: E731
+    ground = lambda img: img[h // 2 + 4:, w // 4: 3 * w // 4].astype(float)
     mud, grass = ground(rgb[0]).mean(), ground(rgb[1]).mean()
     assert mud < 0.75 * grass, (mud, grass)
     # Depth grows toward the horizon on open ground.
@@ -242,13 +243,5 @@ def test_control_helpers_roundtrip():
     for dy in (-0.01, 0.0, 0.01):
         v2, om2 = ctl.pose_change_to_twist(jnp.array([0.05, dy, 0.06, 0.1]), cfg)
         assert abs(float(om2) - 0.6) < 1e-5 and abs(float(v2) - 0.5) < 1e-3
-    q = ctl.quat_from_rpy(0.1, -0.2, 2.5)
-    np.testing.assert_allclose(np.asarray(ctl.rpy_from_quat(q)), [0.1, -0.2, 2.5], atol=1e-5)
-    pts = jnp.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [4.0, 3.0]])
-    s, i, d = ctl.project_on_polyline(pts, 3, jnp.array([4.5, 1.0]))
-    assert float(s) == pytest.approx(5.0) and float(d) == pytest.approx(0.5)
-    p, heading = ctl.point_at_arclength(pts, 3, 5.5)
-    np.testing.assert_allclose(np.asarray(p), [4.0, 1.5], atol=1e-6)
-    assert float(heading) == pytest.approx(np.pi / 2)
     act, bad = ctl.sanitize_action(jnp.array([jnp.inf, 0.0, 0.0, 0.1]), cfg)
     assert int(bad) == 1 and np.all(np.isfinite(np.asarray(act)))

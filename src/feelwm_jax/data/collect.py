@@ -28,10 +28,12 @@ import numpy as np
 
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch, make_drive_chunk
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
-FAILURE_KINDS = ("rollover", "collision", "stall", "diverged")  # = sim.env.FAILURES (checked by the tests)
 POSITIVE_WINDOW_S = 1.0  # the failure-label interval the summary reports the positive rate for
 
 
@@ -119,7 +121,7 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
         raise RuntimeError(f"episode split is inconsistent: {a} steps but episode time {t_end:.3f} s")
     failed, ftime = steps["failed"][-1], steps["failure_time"][-1]
     # The env accumulates time in float32; a failure happens at a physics step, so snap it to that sample.
-    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(FAILURE_KINDS)
+    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(FAILURES)
                 if failed[i]]
     if failures:
         end_reason = min(failures, key=lambda kt: kt[1])[0]
@@ -147,8 +149,6 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
 def _drive_program(env_cfg, num_worlds: int, steps: int):
     """The batched env and its compiled chunk, cached so that a rerun in the same process (resume)
     reuses the compilation."""
-    from feelwm_jax.sim.env import BatchedEnv, RoughTerrainEnv
-    from feelwm_jax.sim.explore import make_drive_chunk
 
     benv = BatchedEnv(RoughTerrainEnv(env_cfg, num_worlds=num_worlds))
     return benv, make_drive_chunk(benv, steps, render=True)
@@ -181,7 +181,7 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[di
 
 def summarize(metas: dict[int, dict]) -> dict:
     """Episodes, end reasons, failure counts and the positive-sample rate over episodes' metadata."""
-    fails = dict.fromkeys(FAILURE_KINDS, 0)
+    fails = dict.fromkeys(FAILURES, 0)
     reasons: dict[str, int] = {}
     samples = positives = 0
     seconds = 0.0
@@ -208,26 +208,24 @@ def _bar(done: int, total: int, width: int = 24) -> str:
     return "[" + "#" * k + "." * (width - k) + "]"
 
 
-def collect(out, episodes: int, seconds: float, world: str = "all", robot: str = "husky", num_worlds: int = 8,
+def collect(out, episodes: int, seconds: float, route: str = "all", robot: str = "husky", num_worlds: int = 8,
             seed: int = 0, chunk_seconds: float = 2.0, log=None) -> dict:
-    """Collect until ``out`` holds ``episodes`` complete episode files; returns the summary dict."""
-    from feelwm_jax.sim.env import FAILURES, EnvConfig
-    from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch
+    """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
+    a random route of the map: "all"); returns the summary dict."""
 
-    assert tuple(FAILURES) == FAILURE_KINDS, (FAILURES, FAILURE_KINDS)
     if log is None:
         log = _progress_printer()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    metas, stale = scan_folder(out, robot, world, seconds)
+    metas, stale = scan_folder(out, robot, route, seconds)
     existing = len(metas)
     rounds = [int(m.get("round", 0)) for m in metas.values()]
     rnd = max(rounds) + 1 if rounds else 0
     next_id = max(metas) + 1 if metas else 0
-    env_cfg = EnvConfig(start=world, episode_seconds=seconds, robot=robot)
+    env_cfg = EnvConfig(start=route, episode_seconds=seconds, robot=robot)
     base_meta = {
-        "robot": robot, "world": env_cfg.world, "start": world, "episode_seconds": f"{seconds:g}",
+        "robot": robot, "world": env_cfg.world, "start": route, "episode_seconds": f"{seconds:g}",
         "seed": str(seed), "round": str(rnd), "worlds": str(num_worlds), "policy": "explore",
         "policy_config": json.dumps(dataclasses.asdict(ExploreConfig())),
         "env_config": json.dumps(dataclasses.asdict(env_cfg)), "versions": json.dumps(versions()),
@@ -249,7 +247,7 @@ def collect(out, episodes: int, seconds: float, world: str = "all", robot: str =
         failures_seen = 0
         first_chunk_s, write_s = None, 0.0
         log(f"[collect] {existing}/{episodes} episodes in {out} (round {rnd}, seed {seed}); "
-            f"{num_worlds} worlds, {seconds:g} s episodes on {world}; the first chunk compiles", final=True)
+            f"{num_worlds} worlds, {seconds:g} s episodes on {route}; the first chunk compiles", final=True)
         while existing + len(new_metas) < episodes:
             tc = time.perf_counter()
             state, pstate, lg = chunk(state, pstate)
@@ -295,53 +293,3 @@ def _progress_printer(stream=None):
         stream.flush()
 
     return log
-
-
-# ----------------------------------------------------------------------------------------------- CLI
-
-
-def cmd_collect(args) -> int:
-    from feelwm_jax.sim.routes import list_routes
-    from feelwm_jax.sim.terrain import SpecError
-    from feelwm_jax.sim.world import ROBOTS
-
-    valid = ["all", *list_routes()]
-    if args.world not in valid:
-        print(f"error: unknown world {args.world!r}; valid: {', '.join(valid)}", file=sys.stderr)
-        return 2
-    if args.robot not in ROBOTS:
-        print(f"error: unknown robot {args.robot!r}; valid: {', '.join(ROBOTS)}", file=sys.stderr)
-        return 2
-    for name, v in (("--episodes", args.episodes), ("--seconds", args.seconds), ("--worlds", args.worlds),
-                    ("--chunk-seconds", args.chunk_seconds)):
-        if v <= 0:
-            print(f"error: {name} must be positive, got {v}", file=sys.stderr)
-            return 2
-    try:
-        s = collect(args.out, args.episodes, args.seconds, world=args.world, robot=args.robot,
-                    num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds)
-    except (CollectError, SpecError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    run = s["this_run"]
-    print(f"{s['episodes']} episodes in {s['out']} ({run['new_episodes']} new this run, round {run['round']}, "
-          f"{run['wall_s']:.1f} s wall)")
-    print("end reasons: " + ", ".join(f"{k} {v}" for k, v in s["end_reasons"].items()))
-    print("failures: " + ", ".join(f"{k} {v}" for k, v in s["failures"].items())
-          + f" ({s['episodes_with_failure']} of {s['episodes']} episodes end in a failure)")
-    print(f"positive rate: {s['positive_fraction_1s']:.4f} of {s['samples']} 100 Hz samples lie within "
-          f"{POSITIVE_WINDOW_S:g} s before a failure")
-    return 0
-
-
-def register(sub, bench_sub=None) -> None:
-    c = sub.add_parser("collect", help="record exploratory driving in B MJX worlds, one MCAP file per episode")
-    c.add_argument("--robot", default="husky")
-    c.add_argument("--world", default="all", help="route to start on (park, forest, hill) or all")
-    c.add_argument("--episodes", type=int, required=True, help="stop when the folder holds this many episodes")
-    c.add_argument("--seconds", type=float, default=30.0, help="time limit of one episode (s)")
-    c.add_argument("--worlds", type=int, default=8, help="parallel worlds")
-    c.add_argument("--out", required=True, help="folder of episode_NNNNN.mcap files (rerun to resume)")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--chunk-seconds", type=float, default=2.0, help="simulated seconds per compiled chunk")
-    c.set_defaults(func=cmd_collect)

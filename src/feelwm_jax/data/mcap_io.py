@@ -43,16 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
-# The sim's channel order, repeated here so that reading a file never imports MuJoCo (tests check they match).
-PROPRIO_CHANNELS = (
-    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
-    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
-    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
-)
+from feelwm_jax.geometry import ground_speed, quat_from_rpy, rpy_from_quat
+from feelwm_jax.schema import ACTION_LABELS, PROPRIO_CHANNELS, WHEEL_JOINTS
+
 SCHEMA_VERSION = "1"
 META_NAME = "episode"
-WHEEL_JOINTS = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
-ACTION_LABELS = ("dx", "dy", "dpsi", "dt")
 RGB_FORMAT = "png"
 DEPTH_FORMAT = "16UC1; png compressed"  # compressed_image_transport's name for a 16-bit PNG; here: mm
 DEPTH_SCALE = 1000.0  # uint16 units per metre
@@ -162,8 +157,9 @@ class EpisodeRecord:
     def validate(self, path="<record>") -> None:
         """Shapes, dtypes, finite values and strictly increasing times; raises EpisodeError."""
         s, f, a = len(self.sample_times), len(self.frame_times), len(self.action_times)
+        c = len(PROPRIO_CHANNELS)
         checks = [
-            (IMU, self.samples.shape == (s, len(PROPRIO_CHANNELS)), f"samples {self.samples.shape}, want ({s}, 21)"),
+            (IMU, self.samples.shape == (s, c), f"samples {self.samples.shape}, want ({s}, {c})"),
             (ODOM, self.positions.shape == (s, 3), f"positions {self.positions.shape}, want ({s}, 3)"),
             (RGB, self.rgb.ndim == 4 and self.rgb.shape[0] == f and self.rgb.shape[3] == 3
              and self.rgb.dtype == np.uint8, f"rgb {self.rgb.shape} {self.rgb.dtype}, want ({f}, H, W, 3) uint8"),
@@ -207,35 +203,6 @@ def _check_finite(path, topic, values: np.ndarray, times) -> None:
     if bad.any():
         i = int(np.argmax(bad))
         raise EpisodeError(path, topic, float(times[i]), f"non-finite value (NaN or inf) in {values[i].tolist()}")
-
-
-# ----------------------------------------------------------------------------------------------- maths
-
-
-def quat_from_rpy(rpy: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) [..., 4] from ZYX roll, pitch, yaw [..., 3] (the sim's ``control.quat_from_rpy``)."""
-    rpy = np.asarray(rpy, np.float64)
-    cr, sr = np.cos(rpy[..., 0] / 2), np.sin(rpy[..., 0] / 2)
-    cp, sp = np.cos(rpy[..., 1] / 2), np.sin(rpy[..., 1] / 2)
-    cy, sy = np.cos(rpy[..., 2] / 2), np.sin(rpy[..., 2] / 2)
-    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy], axis=-1)
-
-
-def rpy_from_quat(q: np.ndarray) -> np.ndarray:
-    """ZYX (roll, pitch, yaw) [..., 3] of (w, x, y, z) quaternions [..., 4] (the sim's formula)."""
-    w, x, y, z = (q[..., i] for i in range(4))
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
-
-
-def ground_speed(q: np.ndarray, vel_body: np.ndarray) -> np.ndarray:
-    """Horizontal norm of R(q) @ v [...]: the sim's ground speed from orientation and body velocity."""
-    w, u = q[..., :1], q[..., 1:]
-    world = vel_body + 2.0 * np.cross(u, np.cross(u, vel_body) + w * vel_body)
-    return np.hypot(world[..., 0], world[..., 1])
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -379,7 +346,7 @@ def _last_good_message(path) -> tuple[str | None, float | None, str]:
         with open(path, "rb") as f:
             for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
                 topic, t = channel.topic, message.log_time / 1e9
-    except Exception as e:  # noqa: BLE001 - any failure of the low-level reader is the corruption we report
+    except Exception as e:
         return topic, t, f"{type(e).__name__}: {e}"
     return topic, t, ""
 
@@ -403,7 +370,7 @@ def read_metadata(path) -> dict:
                     return dict(m.metadata)
     except EpisodeError:
         raise
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise _corrupt(path, e) from e
     raise EpisodeError(path, None, None, f"no {META_NAME!r} metadata record")
 
@@ -473,7 +440,7 @@ def read_episode(path) -> EpisodeRecord:
                     events.append((ns, msg.data))
     except EpisodeError:
         raise
-    except Exception as e:  # noqa: BLE001 - the mcap library's errors (CRC, EOF, decode) all mean corruption
+    except Exception as e:
         # The seeking reader reads chunks ahead, so the place is found by a linear scan.
         raise _corrupt(path, e) from e
     if meta is None:

@@ -35,15 +35,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
+from feelwm_jax import planner_model, similarity
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, LoopState, Method, endpoint_views, pose3
 from feelwm_jax.eval.episodes import start_poses
-from feelwm_jax.metrics import roc_auc, spearman
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv, State
 from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.views import ViewRenderer
 from feelwm_jax.sim.world import build_world, with_routes
+from feelwm_jax.stats import roc_auc, spearman
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,7 @@ def arc_summary(pred_sim: np.ndarray, true_sim: np.ndarray, yaw_rates: np.ndarra
     """Per state [S, K] over the arc sweep: the yaw rate where predicted and true similarity peak, their
     signed difference (rad/s, positive: the model prefers turning further left), the Spearman, and the mean
     z-scored curves (for the plot)."""
-    z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)  # noqa: E731
+    z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)
     best_p, best_t = yaw_rates[np.argmax(pred_sim, 1)], yaw_rates[np.argmax(true_sim, 1)]
     rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
     rho = rho[np.isfinite(rho)]
@@ -119,7 +120,7 @@ _DATA_STATE = ("qpos", "qvel", "ctrl", "time", "qacc_warmstart", "act")
 def replicate_states(base: State, states: State, k: int) -> State:
     """Each of n worlds' states k times, in the Data of an env built for n k worlds (``base``: any of its
     states; Warp sizes its Data by the world count, so a plain ``jnp.repeat`` of the Data would not step)."""
-    rep = lambda x: jnp.repeat(x, k, axis=0)  # noqa: E731
+    rep = lambda x: jnp.repeat(x, k, axis=0)
     data = base.data.replace(**{f: rep(getattr(states.data, f)) for f in _DATA_STATE})
     return State(data, *(jax.tree.map(rep, x) for x in (states.obs, states.reward, states.done, states.metrics,
                                                          states.info)))
@@ -166,8 +167,7 @@ class _Route:
         g = len(goals.xy)
         loop_pcfg = pcfg if driver.kind != "model" else dataclasses.replace(pcfg, iterations=cfg.driver_iterations)
         self.loop = ClosedLoop(benv, encoder, [driver], [cfg.worlds], loop_pcfg,
-                               LoopConfig(), np.broadcast_to(tokens, (cfg.worlds,) + tokens.shape),
-                               np.broadcast_to(goals.xy, (cfg.worlds, g, 2)), np.full(cfg.worlds, g), proprio_stats,
+                               LoopConfig(), tokens[None], goals.xy[None], [g], proprio_stats,
                                context_frames=context_frames)
         self.run = self.loop.make_run(int(round(cfg.snapshot_every_s / ecfg.control_dt)))
         nk = cfg.worlds * pcfg.num_candidates
@@ -182,9 +182,9 @@ class _Route:
 
     def _true_similarity(self, ls: LoopState, actions):
         """True endpoint similarity [n, K] of candidates ``actions`` [n, K, H, 4] (views only, no physics)."""
-        goal = self.loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
+        goal = self.loop.current_goal_tokens(ls.goal_index)
         views = endpoint_views(self.views, self.encoder, pose3(ls.env.obs["pose"]), actions)
-        return jax.vmap(lambda f, g: plan_mod.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
+        return jax.vmap(lambda f, g: similarity.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
 
     def _truth(self, ls: LoopState, actions, rates):
         """Every world's candidates [n, K]: true endpoint similarity, physics failure, and how far the physics
@@ -200,9 +200,9 @@ class _Route:
 def _predictor(loop: ClosedLoop, mcfg, pcfg):
     def predict(params, ls: LoopState, actions):
         ctx = loop.model_contexts(params, mcfg, ls)
-        out = jax.vmap(plan_mod.world_model_rollout(params, mcfg))(ctx, actions)
-        goal = loop.goal_tokens[jnp.arange(actions.shape[0]), ls.goal_index]
-        sim = jax.vmap(lambda f, g: plan_mod.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
+        out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
+        goal = loop.current_goal_tokens(ls.goal_index)
+        sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
         risk = None if out.risk is None else jnp.mean(out.risk, -1)
         return sim, risk
 
@@ -255,7 +255,7 @@ def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates
     (with the risk's spread: std over each state's candidates, mean over states)."""
     out = {**ranking_summary(sim, true_sim, elite_fraction, turn), "arcs": arc_summary(arc_sim, arc_true, yaw_rates)}
     if risk is not None:
-        score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)  # noqa: E731
+        score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)
         out["score"] = {**ranking_summary(score(sim, risk), true_sim, elite_fraction, turn),
                         "lambda_fail": lambda_fail, "risk_std_floor": risk_std_floor,
                         "risk_mean": float(np.mean(risk)), "risk_spread": float(np.mean(np.std(risk, axis=1))),
@@ -303,7 +303,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
             sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
             turn = np.asarray(jax.device_get(jnp.sum(actions[..., 2], -1)))
             live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
-            keep = lambda x, live=live: None if x is None else np.asarray(x)[live]  # noqa: E731
+            keep = lambda x, live=live: None if x is None else np.asarray(x)[live]
             preds, a_pred = {}, {}
             for name, (params, _) in models.items():
                 preds[name] = tuple(map(keep, jax.device_get(predictors[name](params, ls, actions))))

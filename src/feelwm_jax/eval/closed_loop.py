@@ -34,12 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from feelwm_jax import parallel
+from feelwm_jax import parallel, planner_model
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import ModelConfig
-from feelwm_jax.data.sampler import pose_change
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval.metrics import advance_goal
+from feelwm_jax.geometry import pose_change
+from feelwm_jax.schema import PROPRIO_CHANNELS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
 from feelwm_jax.sim.explore import reference_action
@@ -47,6 +48,8 @@ from feelwm_jax.sim.views import ViewRenderer
 
 METHOD_KINDS = ("model", "reference", "straight", "oracle")
 PLANNED = ("model", "oracle")  # kinds that execute a CEM plan
+
+_ACC_Z = PROPRIO_CHANNELS.index("acc_z")
 
 
 @dataclass(frozen=True)
@@ -147,7 +150,9 @@ class ClosedLoop:
     """Bind an env (B worlds), a frozen encoder and the compared methods; ``init``, ``step``, ``make_run``.
 
     methods / worlds: which method drives how many worlds (contiguous blocks, in order; sum = B).
-    goals: tokens [B, G, N, E] and positions [B, G, 2] per world (padded; ``n_goals`` [B] real ones).
+    goals: per route, tokens [R, G, N, E] and positions [R, G, 2] (padded; ``n_goals`` [R] real ones), and
+    ``goal_route`` [B]: the route each world follows (default: every world route 0, R = 1). The tables are
+    stored once per route, not copied per world.
     proprio_stats: (mean [C], std [C]) the models were trained with (the dataset manifest's).
     video_worlds: worlds whose camera frames go into the log (``rgb`` [steps, K, H, W, 3]).
     context_frames: frames of context to keep when no model method sets it (default 1).
@@ -159,7 +164,8 @@ class ClosedLoop:
 
     def __init__(self, benv: BatchedEnv, encoder, methods: Sequence[Method], worlds: Sequence[int],
                  planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig, goal_tokens, goal_xy, n_goals,
-                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None, mesh=None):
+                 proprio_stats, video_worlds: Sequence[int] = (), context_frames: int | None = None, mesh=None,
+                 goal_route=None):
         dt = benv.env.cfg.control_dt
         if len(methods) != len(worlds) or sum(worlds) != benv.num_worlds or min(worlds) < 1:
             raise ValueError(f"worlds per method {tuple(worlds)} must be positive and sum to the env's "
@@ -182,11 +188,22 @@ class ClosedLoop:
         self.planned = jnp.asarray(np.repeat([m.kind in PLANNED for m in methods], self.worlds))
         self.pcfg, self.cfg = planner_cfg, loop_cfg
         self.goal_tokens, self.goal_xy = jnp.asarray(goal_tokens), jnp.asarray(goal_xy)
-        self.n_goals = jnp.asarray(n_goals, jnp.int32)
+        self.n_goals = jnp.asarray(n_goals, jnp.int32).reshape(-1)
+        r = self.goal_tokens.shape[0]
+        if self.goal_tokens.ndim != 4 or self.goal_xy.shape[:2] != self.goal_tokens.shape[:2] or \
+                self.n_goals.shape != (r,):
+            raise ValueError(f"goals per route: tokens [R, G, N, E], positions [R, G, 2], counts [R]; got "
+                             f"{self.goal_tokens.shape}, {self.goal_xy.shape}, {self.n_goals.shape}")
+        route = np.zeros(benv.num_worlds, np.int32) if goal_route is None else np.asarray(goal_route, np.int32)
+        if route.shape != (benv.num_worlds,) or route.min() < 0 or route.max() >= r:
+            raise ValueError(f"goal_route must give each of the {benv.num_worlds} worlds one of the {r} goal "
+                             f"routes, got {route.tolist()}")
+        self.goal_route = jnp.asarray(route)
         self.prop_mean = jnp.asarray(proprio_stats[0], jnp.float32)
         self.prop_std = jnp.asarray(proprio_stats[1], jnp.float32)
-        self.planners = tuple(plan_mod.make_batched_planner(m.model_cfg, planner_cfg) if m.kind == "model" else None
-                              for m in methods)
+        self.planners = tuple(
+            planner_model.make_batched_planner(m.model_cfg, planner_cfg) if m.kind == "model" else None
+            for m in methods)
         self.video_worlds = tuple(int(w) for w in video_worlds)
         self._rc = self.env.render_context(benv.num_worlds)
         # The oracle renders every oracle world's candidates in one call (Warp fixes the world count).
@@ -199,18 +216,22 @@ class ClosedLoop:
         self.straight_speed = float(speed)
         self.mesh = self._fit(mesh)
 
+    def current_goal_tokens(self, goal_index, sl: slice = slice(None)):
+        """The goal image tokens [n, N, E] worlds ``sl`` follow now (``goal_index`` [n]: theirs)."""
+        return self.goal_tokens[self.goal_route[sl], goal_index]
+
     def method_of_world(self) -> list[str]:
         return [m.name for m, n in zip(self.methods, self.worlds, strict=True) for _ in range(n)]
 
-    def observe(self, env_state: State):
-        """Encoded frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
+    def encode_views(self, env_state: State):
+        """Encoded camera frames [B, N, E], standardized proprio windows [B, W, C] and the RGB frames."""
         rgb, depth = self._on_every_device(lambda d: self.env.render_batch(d, self._rc))(env_state.data)
         tokens = self.encoder.encode(self.encoder.params, preprocess.rgbd(rgb, depth))
         proprio = (env_state.obs["proprio"] - self.prop_mean) / self.prop_std
         return tokens, proprio, rgb
 
     def _fresh_context(self, tokens, proprio, poses):
-        rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)  # noqa: E731
+        rep = lambda x: jnp.repeat(x[:, None], self.context_frames, axis=1)
         return rep(tokens), rep(proprio), rep(poses)
 
     def init(self, env_state: State, key) -> LoopState:
@@ -221,7 +242,7 @@ class ClosedLoop:
         return self._init_jit(env_state, key)
 
     def _init(self, env_state: State, key) -> LoopState:
-        tokens, proprio, _ = self.observe(env_state)
+        tokens, proprio, _ = self.encode_views(env_state)
         ctx_t, ctx_p, ctx_pose = self._fresh_context(tokens, proprio, pose3(env_state.obs["pose"]))
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
@@ -229,12 +250,12 @@ class ClosedLoop:
                          jnp.zeros(b, jnp.int32), jnp.zeros((), jnp.int32), key)
 
     def model_contexts(self, params, mcfg: ModelConfig, ls: LoopState, sl: slice = slice(None)):
-        """The planner's encoded context (``plan.ModelContext`` [n...]) of worlds ``sl`` for one model."""
+        """The planner's encoded context (``planner_model.ModelContext`` [n...]) of worlds ``sl`` for one model."""
         poses = ls.poses[sl]
         past = pose_change(poses[:, :-1], poses[:, 1:], xp=jnp)
         past = jnp.concatenate([past, jnp.full(past.shape[:-1] + (1,), self.env.cfg.control_dt)], -1)
         proprio = ls.proprio[sl] if mcfg.proprio_input else None
-        return jax.vmap(lambda t, p, a: plan_mod.model_context(params, mcfg, t, p, a),
+        return jax.vmap(lambda t, p, a: planner_model.model_context(params, mcfg, t, p, a),
                         in_axes=(0, 0 if proprio is not None else None, 0))(ls.tokens[sl], proprio, past)
 
     def _replan_method(self, i: int, params, ls: LoopState, key, warm):
@@ -242,7 +263,7 @@ class ClosedLoop:
         m, sl = self.methods[i], self.slices[i]
         ctx = self.model_contexts(params, m.model_cfg, ls, sl)
         n = self.worlds[i]
-        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        goal = self.current_goal_tokens(ls.goal_index[sl], sl)
         result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm[sl])
         return result.rates
 
@@ -251,7 +272,7 @@ class ClosedLoop:
 
     def _replan_oracle(self, i: int, ls: LoopState, key, warm):
         sl, n = self.slices[i], self.worlds[i]
-        goal = self.goal_tokens[sl][jnp.arange(n), ls.goal_index[sl]]
+        goal = self.current_goal_tokens(ls.goal_index[sl], sl)
         pose = pose3(ls.env.obs["pose"][sl])
         result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg,
                                      warm[sl])
@@ -281,30 +302,43 @@ class ClosedLoop:
             v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(self.straight_speed), env.cfg.control)
             return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
-        targets = self.goal_xy[jnp.arange(self.benv.num_worlds), goal_index]
+        targets = self.goal_xy[self.goal_route, goal_index]
         return ref, jax.vmap(straight)(state, targets)
 
     def step(self, params, ls: LoopState):
-        """One control step for all worlds (the scan body; also callable on its own)."""
-        env = self.env
+        """One control step for all worlds (the scan body; also callable on its own): ``restart`` the worlds
+        whose episode ended, ``act`` (plan or control, then advance the physics), ``observe`` the result."""
         key, k_plan = jax.random.split(ls.key)
-        state = self._on_every_device(jax.vmap(env.reset_done))(ls.env)
+        ls, new_ep = self.restart(ls)
+        state, action, rates, plan_step = self.act(params, ls, new_ep, k_plan)
+        return self.observe(ls, state, action, rates, plan_step, key)
+
+    def restart(self, ls: LoopState):
+        """Worlds whose last step ended an episode start the next one (``env.reset_done``, the one place
+        episodes restart) with a context of their first frame and goal 0. Returns (loop state, new_ep [B])."""
+        state = self._on_every_device(jax.vmap(self.env.reset_done))(ls.env)
         new_ep = state.info["time"] <= 0.0
         # The restarted worlds' first frame: rendered only when some world restarted this step (rare),
         # otherwise the newest context frame stands in (and is not used).
-        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.observe(state)[:2],
+        tokens, proprio = jax.lax.cond(jnp.any(new_ep), lambda: self.encode_views(state)[:2],
                                        lambda: (ls.tokens[:, -1], ls.proprio[:, -1]))
         fresh_t, fresh_p, fresh_pose = self._fresh_context(tokens, proprio, pose3(state.obs["pose"]))
-        sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
+        sel = lambda new, old: jnp.where(new_ep.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
         ls = ls._replace(env=state, tokens=sel(fresh_t, ls.tokens), proprio=sel(fresh_p, ls.proprio),
                          poses=sel(fresh_pose, ls.poses), goal_index=jnp.where(new_ep, 0, ls.goal_index))
+        return ls, new_ep
+
+    def act(self, params, ls: LoopState, new_ep, key):
+        """Each world's action (its method's plan step or controller) and the physics advanced by it.
+        Returns (env state, action [B, 4], plan rates [B, H, 3], plan step [B])."""
+        state = ls.env
         # Every world replans every replan_every steps; a world restarted between two replans gets its own
         # plan at once (the whole batch is replanned and only it takes the result; restarts are rare) and
         # executes it from its first step until the next common replan.
         k = ls.step % self.cfg.replan_every
         take = (k == 0) | (new_ep & self.planned)  # a restarted controller world needs no plan
         if any(m.kind in PLANNED for m in self.methods):
-            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, k_plan, new_ep),
+            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, key, new_ep),
                                  lambda: ls.plan_rates)
         else:
             fresh = ls.plan_rates
@@ -317,18 +351,23 @@ class ClosedLoop:
             kid = self.kind_id[:, None]
             reference, straight_id = METHOD_KINDS.index("reference"), METHOD_KINDS.index("straight")
             action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
-        state = self._on_every_device(jax.vmap(env.step))(state, action)
-        tokens, proprio, rgb = self.observe(state)
-        push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)  # noqa: E731
+        state = self._on_every_device(jax.vmap(self.env.advance))(state, action)
+        return state, action, rates, plan_step
+
+    def observe(self, ls: LoopState, state: State, action, rates, plan_step, key):
+        """The new frame into every context, goals advanced, and the step's log. Returns (loop state, log)."""
+        env = self.env
+        tokens, proprio, rgb = self.encode_views(state)
+        push = lambda hist, x: jnp.concatenate([hist[:, 1:], x[:, None]], axis=1)
         xy_yaw = pose3(state.obs["pose"])
         goal_index = jax.vmap(lambda g, p, gx, n: advance_goal(g, p, gx, n, self.cfg.goal_radius,
                                                                 self.cfg.pass_corridor))(
-            ls.goal_index, xy_yaw[:, :2], self.goal_xy, self.n_goals)
+            ls.goal_index, xy_yaw[:, :2], self.goal_xy[self.goal_route], self.n_goals[self.goal_route])
         ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, xy_yaw),
                        goal_index, rates, plan_step + 1, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
-               "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, 2], "episode": state.info["episode"],
+               "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, _ACC_Z], "episode": state.info["episode"],
                "arrived": state.info["arrived"], "time": state.info["time"], "plan_rates": rates}
         if self.video_worlds:
             log["rgb"] = rgb[jnp.asarray(self.video_worlds)]

@@ -20,9 +20,11 @@ from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
 from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import Route, as_route
 from feelwm_jax.sim.world import build_world, with_routes
 
@@ -128,8 +130,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     g = len(goals.xy)
     video = [] if video_episode is None else [m * episodes + video_episode for m in range(len(methods))]
     loop = ClosedLoop(benv, encoder, methods, [episodes] * len(methods), planner_cfg, loop_cfg,
-                      np.broadcast_to(tokens, (b,) + tokens.shape), np.broadcast_to(goals.xy, (b, g, 2)),
-                      np.full(b, g), proprio_stats, video_worlds=video, mesh=mesh)
+                      tokens[None], goals.xy[None], [g], proprio_stats, video_worlds=video, mesh=mesh)
     if mesh is not None:
         state = parallel.replicate(state, mesh)  # the physics state lives whole on every device
     ls = loop.init(state, jax.random.key(seed + 1))
@@ -137,30 +138,25 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
     run = loop.make_run(chunk_steps)
     names = loop.method_of_world()
     max_steps = int(np.ceil(route.time_limit_s / dt)) + 1
-    logs: list[dict] = []
-    end_step = np.full(b, -1)
-    ends = {"arrived": 0, "failure": 0, "timeout": 0}
-    compile_s, t0, steps = None, time.perf_counter(), 0
+    ends = {"arrived": 0, "failure": 0, "timeout": 0, "ended": 0}
+    t0 = time.perf_counter()
     log(f"[eval {route_name}] {len(methods)} methods x {episodes} episodes = {b} worlds, "
         f"{planner_cfg.num_candidates} candidates x {planner_cfg.iterations} iterations, replan every "
         f"{loop_cfg.replan_every} steps; up to {route.time_limit_s:g} s simulated")
-    while (end_step < 0).any() and steps < max_steps:
-        tc = time.perf_counter()
-        ls, out = run(params, ls)
-        out = jax.device_get(out)
-        if compile_s is None:
-            compile_s = time.perf_counter() - tc
-        done = out["done"] & (out["episode"] == 0)
-        for w in np.flatnonzero(end_step < 0):
-            if done[:, w].any():
-                i = int(np.argmax(done[:, w]))
-                end_step[w] = steps + i
-                ends[_end_of(out, i, w)[0]] += 1
-        logs.append(out)
-        steps += chunk_steps
-        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {int((end_step >= 0).sum())}/{b} "
+    tc = [t0]
+
+    def progress(steps: int, out: dict, ended: list[tuple[int, int]]) -> None:
+        for w, i in ended:
+            ends[_end_of(out, i, w)[0]] += 1
+        ends["ended"] += len(ended)
+        now = time.perf_counter()
+        log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {ends['ended']}/{b} "
             f"({ends['arrived']} at the goal, {ends['failure']} failed)  "
-            f"({time.perf_counter() - t0:.0f} s wall, {time.perf_counter() - tc:.1f} s this chunk)")
+            f"({now - t0:.0f} s wall, {now - tc[0]:.1f} s this chunk)")
+        tc[0] = now
+
+    ls, logs, end_step, steps, chunk_s = drive_first_episodes(lambda c: run(params, c), ls, b, max_steps, progress)
+    compile_s = chunk_s[0] if chunk_s else None
     cat = {k: np.concatenate([o[k] for o in logs]) for k in logs[0]}
     traces = []
     for w in range(b):
@@ -193,7 +189,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
                       "rule": f"next goal when the privileged position is within {loop_cfg.goal_radius:g} m "
                               "of the current goal's recorded position, or past it (beyond its cross-line) within "
                               f"{loop_cfg.pass_corridor:g} m of it (one per control step)"}}
-    scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads  # noqa: E731 - has a risk term
+    scored = lambda m: m.kind == "model" and m.model_cfg.physical_heads
     mdesc = [{"name": m.name, "kind": m.kind, "lambda_fail": m.lambda_fail if scored(m) else None,
               "variant": m.model_cfg.variant if m.model_cfg else None} for m in methods]
     return RouteResult(route_name, mdesc, episodes, traces, agg, goals, info, route)

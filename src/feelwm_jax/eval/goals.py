@@ -26,7 +26,14 @@ import numpy as np
 
 from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
-from feelwm_jax.sim.env import FAILURES, BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.eval.first_episodes import drive_first_episodes
+from feelwm_jax.paths import envs_dir
+from feelwm_jax.schema import FAILURES
+from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.explore import make_drive_chunk, reference_action
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.terrain import load_world_spec
+from feelwm_jax.sim.world import build_world, with_routes
 
 # Goal images every 5 m of the reference traversal: at this spacing the straight lines between goal
 # positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
@@ -79,9 +86,6 @@ def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float)
     import hashlib
     import json
 
-    from feelwm_jax.paths import envs_dir
-    from feelwm_jax.sim.terrain import load_world_spec
-
     spec, _ = load_world_spec(env_cfg.world)
     robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
     payload = json.dumps({"world": spec, "goals": route.goals, "reference": route.reference,
@@ -106,9 +110,6 @@ def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
 def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, env_cfg: EnvConfig | None = None,
                  chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
     """Drive every route's reference line once (one world per route) and keep its goal frames."""
-    from feelwm_jax.sim.explore import make_drive_chunk, reference_action
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.world import build_world, with_routes
 
     rs = [as_route(r) for r in routes]
     routes = [r.name for r in rs]
@@ -125,31 +126,35 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     poses = jnp.asarray([r.start_pose for r in rs], jnp.float32)
     route_ids = jnp.asarray([env.route_names.index(r) for r in routes], jnp.int32)
     state = benv.reset_at(jax.random.split(jax.random.key(0), len(routes)), poses, route_ids)
-    policy = lambda p, s: reference_action(env, p, s, speed)  # noqa: E731
+    policy = lambda p, s: reference_action(env, p, s, speed)
     chunk = make_drive_chunk(benv, chunk_steps, policy=policy, render=True)
     pstate = jnp.zeros(len(routes))
     rgb0, depth0 = (np.asarray(a) for a in benv.render(state))
     frames = {"rgb": [rgb0[None]], "depth": [depth0[None]], "pose": [np.asarray(state.obs["pose"])[None]]}
-    end = [None] * len(routes)
     failed_at = [None] * len(routes)
-    t0, steps = time.perf_counter(), 0
+    t0 = time.perf_counter()
     max_steps = int(np.ceil(limit / cfg.control_dt))
-    while any(e is None for e in end) and steps < max_steps:
-        state, pstate, out = chunk(state, pstate)
-        out = jax.device_get(out)
+
+    def drive(carry):
+        state, pstate, out = chunk(*carry)
+        return (state, pstate), out
+
+    routes_done = [0]
+
+    def progress(steps: int, out: dict, ended: list[tuple[int, int]]) -> None:
         for k in ("rgb", "depth", "pose"):
             frames[k].append(out[k])
-        for w in range(len(routes)):
-            if end[w] is None and out["done"][:, w].any():
-                i = int(np.argmax(out["done"][:, w]))
-                end[w] = steps + i + 1  # index into frames (frame 0 is the start)
-                if out["failed"][i, w].any():
-                    failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
-                elif not out["arrived"][i, w]:
-                    failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
-        steps += chunk_steps
+        for w, i in ended:
+            if out["failed"][i, w].any():
+                failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
+            elif not out["arrived"][i, w]:
+                failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
+        routes_done[0] += len(ended)
         log(f"[goals] reference traversal {steps * cfg.control_dt:5.1f} s simulated, "
-            f"{sum(e is not None for e in end)}/{len(routes)} routes done, {time.perf_counter() - t0:.0f} s wall")
+            f"{routes_done[0]}/{len(routes)} routes done, {time.perf_counter() - t0:.0f} s wall")
+
+    _, _, end_step, _, _ = drive_first_episodes(drive, (state, pstate), len(routes), max_steps, progress)
+    end = [None if e < 0 else int(e) + 1 for e in end_step]  # index into frames (frame 0 is the start)
     cat = {k: np.concatenate(v) for k, v in frames.items()}
     out_sets = {}
     for w, name in enumerate(routes):
@@ -175,12 +180,11 @@ def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, s
     """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones
     and those recorded in another world (``world_fingerprint``). ``routes``: names or Route objects (e.g.
     ``routes.section``s); the result is keyed by route name."""
-    from feelwm_jax.sim.routes import as_route
 
     by_name = {r.name: r for r in (as_route(x) for x in routes)}
     routes = list(by_name)
     cache_dir = Path(cache_dir)
-    path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"  # noqa: E731
+    path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"
     have = {}
     for r in routes:
         if path(r).exists():

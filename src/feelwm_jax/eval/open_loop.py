@@ -33,7 +33,9 @@ import jax
 import numpy as np
 
 from feelwm_jax import plan as plan_mod
-from feelwm_jax.data.sampler import integrate_pose_changes, pose_change
+from feelwm_jax import planner_model
+from feelwm_jax.data.dataset import load_manifest, open_arrays
+from feelwm_jax.geometry import integrate_pose_changes, pose_change
 
 CAMERA_HZ = 10.0  # frames per second of the datasets (the control rate of the recorded driving)
 QUERY_FORMAT = 1
@@ -54,7 +56,6 @@ def make_queries(dataset, count: int = 100, horizon_s: float = 3.2, steps: int =
                  seed: int = 0, step_durations_s: tuple[float, ...] | None = None) -> dict:
     """``count`` seeded queries from ``dataset``'s validation split (distinct present frames, drawn uniformly
     over every frame that has a full context with complete proprio windows and its goal inside the episode)."""
-    from feelwm_jax.data.dataset import load_manifest, open_arrays
 
     durations = tuple(step_durations_s) if step_durations_s else (horizon_s / steps,) * steps
     if len(durations) != steps or abs(sum(durations) - horizon_s) > 1e-6:
@@ -85,7 +86,6 @@ def make_queries(dataset, count: int = 100, horizon_s: float = 3.2, steps: int =
 
 def load_queries(path, dataset) -> dict:
     """A query file, checked against ``dataset`` (the frames it indexes must be that dataset's)."""
-    from feelwm_jax.data.dataset import load_manifest
 
     q = json.loads(Path(path).read_text())
     if q.get("format") != QUERY_FORMAT:
@@ -109,8 +109,6 @@ class QueryInputs:
 
 
 def query_inputs(dataset, queries: dict) -> QueryInputs:
-    from feelwm_jax.data.dataset import load_manifest, open_arrays
-
     manifest = load_manifest(dataset)
     a = open_arrays(dataset, manifest)
     t = queries["context_frames"]
@@ -189,10 +187,10 @@ def baseline_actions(kind: str, inputs: QueryInputs, pcfg: plan_mod.PlannerConfi
 def model_actions(params, model_cfg, inputs: QueryInputs, pcfg: plan_mod.PlannerConfig, lambda_fail: float,
                   seed: int = 0, chunk: int = 25) -> np.ndarray:
     """[Q, H, 4]: the CEM plan of each query (key ``seed`` + query index, the same for every model)."""
-    planner = plan_mod.make_batched_planner(model_cfg, pcfg)
+    planner = planner_model.make_batched_planner(model_cfg, pcfg)
     use_proprio = model_cfg.proprio_input
-    encode = jax.jit(jax.vmap(lambda t, p, a: plan_mod.model_context(params, model_cfg, t, p if use_proprio else None,
-                                                                     a)))
+    encode = jax.jit(jax.vmap(
+        lambda t, p, a: planner_model.model_context(params, model_cfg, t, p if use_proprio else None, a)))
     n = len(inputs.truth)
     out = []
     for s in range(0, n, chunk):
@@ -217,7 +215,7 @@ def evaluate_open_loop(models: dict, dataset, queries: dict, out, pcfg: plan_mod
         if m.model_cfg.context_frames != queries["context_frames"]:
             raise ValueError(f"{name} takes {m.model_cfg.context_frames} context frames, the queries "
                              f"{queries['context_frames']}")
-        plan_mod.check_planner_matches_model(pcfg, m.model_cfg)
+        planner_model.check_planner_matches_model(pcfg, m.model_cfg)
     inputs = query_inputs(dataset, queries)
     result = {"dataset": str(dataset), "queries": len(inputs.truth), "horizon_s": queries["horizon_s"],
               "step_durations_s": list(pcfg.step_durations_s), "lambda_fail": lambda_fail,

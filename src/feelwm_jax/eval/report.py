@@ -19,9 +19,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.drive import write_video
-from feelwm_jax.sim.env import FAILURES
-from feelwm_jax.sim.terrain import SpecError, Terrain, bilinear, save_map_png
+from feelwm_jax.sim.routes import load_route
+from feelwm_jax.sim.spec import SpecError
+from feelwm_jax.sim.terrain import Terrain, bilinear, save_map_png
 
 ACC_HZ = 100.0  # acc_z sample rate
 # Readable on the dark roughness map and on white plots alike.
@@ -205,8 +207,6 @@ def rolling_std(x, window: int) -> np.ndarray:
 
 
 def _route_of(r):
-    from feelwm_jax.sim.routes import load_route
-
     if getattr(r, "route_spec", None) is not None:
         return r.route_spec
     try:

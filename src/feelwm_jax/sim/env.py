@@ -11,24 +11,21 @@ Every function here is written for one world; ``BatchedEnv`` vmaps them and jits
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from feelwm_jax import geometry as geo
+from feelwm_jax.schema import FAILURES, HUSKY, PROPRIO_CHANNELS, WHEEL_JOINTS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.terrain import bilinear
 from feelwm_jax.sim.world import TIMESTEP, World, build_world
 
-# Proprio channels of one 100 Hz sample, in order (21 = ModelConfig.proprio_channels).
-PROPRIO_CHANNELS = (
-    "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
-    "wheel_vel_fl", "wheel_vel_fr", "wheel_vel_rl", "wheel_vel_rr",
-    "wheel_trq_fl", "wheel_trq_fr", "wheel_trq_rl", "wheel_trq_rr", "ground_speed",
-)
-FAILURES = ("rollover", "collision", "stall", "diverged")
+# Positions in a proprio sample (schema.PROPRIO_CHANNELS) that the env itself reads.
+_GYRO_Z, _ROLL, _YAW, _GROUND_SPEED = (HUSKY.index(c) for c in ("gyro_z", "roll", "yaw", "ground_speed"))
 
 
 @dataclass(frozen=True)
@@ -82,6 +79,21 @@ class EnvConfig:
             raise ValueError(f"camera_mount must be 'gimbal' or 'fixed', got {self.camera_mount!r}")
 
 
+class _Substep(NamedTuple):
+    """What one physics substep of ``advance`` carries to the next."""
+
+    data: Any  # mjx Data
+    window: jax.Array  # [W, C] proprio window, oldest first
+    samples: jax.Array  # valid samples in the window
+    failed: jax.Array  # [len(FAILURES)] bool, sticky within the episode
+    failure_time: jax.Array  # [len(FAILURES)] s, -1 until it happens
+    stall_timer: jax.Array  # s the robot has been commanded but not moving
+    time: jax.Array  # s into the episode
+    distance: jax.Array  # m driven over the ground this episode
+    yaw_integral: jax.Array  # the yaw-rate controller's integral
+    ground_speed_avg: jax.Array  # 0.25 s moving average of the ground speed (the stall test)
+
+
 @jax.tree_util.register_dataclass
 @dataclass
 class State:
@@ -119,7 +131,7 @@ class RoughTerrainEnv:
         self._start_routes = jnp.arange(len(names)) if cfg.start == "all" else jnp.array([names.index(cfg.start)])
         kmax = max(len(r.reference) for r in self.world.routes.values())
         gmax = max(len(r.goals) for r in self.world.routes.values())
-        pad = lambda pts, k: np.array(list(pts) + [pts[-1]] * (k - len(pts)), np.float32)  # noqa: E731
+        pad = lambda pts, k: np.array(list(pts) + [pts[-1]] * (k - len(pts)), np.float32)
         self.ref_points = jnp.asarray(np.stack([pad(self.world.routes[n].reference, kmax) for n in names]))
         self.ref_counts = jnp.asarray([len(self.world.routes[n].reference) for n in names])
         self.goal_points = jnp.asarray(np.stack([pad(self.world.routes[n].goals, gmax) for n in names]))
@@ -129,7 +141,12 @@ class RoughTerrainEnv:
         self._origin, self._res = t.origin, t.resolution
         self._extent = t.extent
         self._ids = self.world.ids
-        self._wheel_offsets = jnp.array([[0.256, 0.2775], [0.256, -0.2775], [-0.256, 0.2775], [-0.256, -0.2775]])
+        # Wheel centres in the chassis frame, from the robot's model file (its wheel bodies' positions).
+        wheel_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, w) for w in WHEEL_JOINTS]
+        offsets = m.body_pos[wheel_bodies, :2]  # FL, FR, RL, RR
+        self._wheel_offsets = jnp.asarray(offsets, jnp.float32)
+        self._wheelbase = float(offsets[0, 0] - offsets[2, 0])
+        self._track = float(offsets[0, 1] - offsets[1, 1])
         self._render_ctx: dict[int, Any] = {}
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
@@ -158,10 +175,10 @@ class RoughTerrainEnv:
         hw = self.ground_height(wx, wy)
         front, rear = 0.5 * (hw[0] + hw[1]), 0.5 * (hw[2] + hw[3])
         left, right = 0.5 * (hw[0] + hw[2]), 0.5 * (hw[1] + hw[3])
-        pitch = jnp.arctan2(rear - front, 2 * 0.256)
-        roll = jnp.arctan2(left - right, 2 * 0.2775)
+        pitch = jnp.arctan2(rear - front, self._wheelbase)
+        roll = jnp.arctan2(left - right, self._track)
         z = jnp.max(hw) + self.cfg.control.wheel_radius + 0.01
-        quat = ctl.quat_from_rpy(roll, pitch, yaw)
+        quat = geo.quat_from_rpy(jnp.stack([roll, pitch, yaw]), jnp)
         return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.mj_model.nq - 7)])
 
     def _start_pose(self, key, route):
@@ -170,8 +187,8 @@ class RoughTerrainEnv:
         if self.cfg.start_mode == "route_start":
             xy, heading = pts[0], jnp.arctan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
             return xy, heading
-        s = jax.random.uniform(k1, (), minval=0.0, maxval=0.8) * ctl.polyline_length(pts, n)
-        xy, heading = ctl.point_at_arclength(pts, n, s)
+        s = jax.random.uniform(k1, (), minval=0.0, maxval=0.8) * geo.polyline_length(pts, n, jnp)
+        xy, heading = geo.point_at_arclength(pts, s, n, jnp)
         lateral = jax.random.uniform(k2, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_xy
         xy = xy + lateral * jnp.stack([-jnp.sin(heading), jnp.cos(heading)])
         heading = heading + jax.random.uniform(k3, (), minval=-1.0, maxval=1.0) * self.cfg.start_noise_yaw
@@ -180,19 +197,20 @@ class RoughTerrainEnv:
     def read_sample(self, data):
         """One 100 Hz proprio sample [C] from the sensors (body frame; IMU specific force includes gravity)."""
         sd, ids = data.sensordata, self._ids
-        rpy = ctl.rpy_from_quat(sd[ids["base_quat"]:ids["base_quat"] + 4])
+        quat = sd[ids["base_quat"]:ids["base_quat"] + 4]
+        rpy = geo.rpy_from_quat(quat, jnp)
         wheels = jnp.stack([sd[ids[f"wheel_{w}_vel"]] for w in ("fl", "fr", "rl", "rr")])
         torques = jnp.stack([sd[ids[f"wheel_{w}_trq"]] for w in ("fl", "fr", "rl", "rr")])
         # Ground speed: the horizontal part of the IMU's velocity in the world frame, so that it can be
         # recomputed exactly from a log's orientation and body velocity (nav_msgs/Odometry).
         vel = sd[ids["imu_vel"]:ids["imu_vel"] + 3]
-        ground = jnp.linalg.norm(ctl.rotate_body_to_world(sd[ids["base_quat"]:ids["base_quat"] + 4], vel)[:2])[None]
+        ground = jnp.linalg.norm(geo.rotate_body_to_world(quat, vel, jnp)[:2])[None]
         return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3],
                                 sd[ids["imu_vel"]:ids["imu_vel"] + 3], rpy, wheels, torques, ground])
 
     def pose(self, data):
         """(x, y, z, roll, pitch, yaw) of the base."""
-        return jnp.concatenate([data.qpos[:3], ctl.rpy_from_quat(data.qpos[3:7])])
+        return jnp.concatenate([data.qpos[:3], geo.rpy_from_quat(data.qpos[3:7], jnp)])
 
     # -------------------------------------------------------------------------------------- reset / step
 
@@ -213,7 +231,7 @@ class RoughTerrainEnv:
         if placed:
             data = self.place(data)
         zero = jnp.zeros((), jnp.float32)
-        s0, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], xy)
+        s0, _, _ = geo.project_on_polyline(self.ref_points[route], xy, self.ref_counts[route], jnp)
         obs = {
             "proprio": jnp.zeros((self.cfg.proprio_window, len(PROPRIO_CHANNELS)), jnp.float32),
             "pose": jnp.concatenate([qpos[:3], jnp.stack([zero, zero, heading])]).astype(jnp.float32),
@@ -256,8 +274,9 @@ class RoughTerrainEnv:
 
     def reset_done(self, state: State) -> State:
         """Lazy auto-reset: worlds whose last step ended an episode start a new one; counters carry over.
-        ``step`` does this first; a policy that must see the new episode's first state calls it before acting
-        (a no-op for worlds that are not done)."""
+        The one place episodes restart: ``step`` calls it before ``advance``; a policy that must see the new
+        episode's first state calls it, acts, then calls ``advance`` (it is a no-op for worlds not done, but
+        advances every world's key)."""
         key, sub = jax.random.split(state.info["key"])
         fresh = self.reset(sub, placed=False)  # placed once below, after the selection
         fresh.info["key"] = key
@@ -273,25 +292,31 @@ class RoughTerrainEnv:
             qacc_warmstart=jnp.where(state.done, fd.qacc_warmstart, d.qacc_warmstart),
             act=jnp.where(state.done, fd.act, d.act))
         data = self.place(data)
-        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)  # noqa: E731
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(state.done, x, y), a, b)
         info = pick(fresh.info, state.info)
         info["key"] = key  # every world advances its key, so later resets draw new starts
         return State(data, pick(fresh.obs, state.obs), jnp.zeros_like(state.reward), jnp.zeros((), bool),
                      pick(fresh.metrics, state.metrics), info)
 
     def step(self, state: State, action) -> State:
-        """One control period for one world. ``action``: (dx, dy, dpsi, dt), body frame."""
+        """One control period for one world: ``reset_done``, then ``advance``. ``action``: (dx, dy, dpsi, dt),
+        body frame."""
+        return self.advance(self.reset_done(state), action)
+
+    def advance(self, state: State, action) -> State:
+        """One control period of a world whose episode is running (``reset_done`` already applied: a caller
+        that must see a restarted world's first state, as the closed loop does, resets it, acts, then
+        advances)."""
         from mujoco import mjx
 
         cfg = self.cfg
-        state = self.reset_done(state)
         action, bad = ctl.sanitize_action(jnp.asarray(action, jnp.float32), cfg.control)
         v_cmd, omega_cmd = ctl.pose_change_to_twist(action, cfg.control)
         info = dict(state.info)
 
-        def substep(carry, _):
-            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
-            yaw_rate = window[-1, 5]  # body z rate from the gyro (the last sample)
+        def substep(c: _Substep, _):
+            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = c
+            yaw_rate = window[-1, _GYRO_Z]  # body z rate from the gyro (the last sample)
             wheels, yaw_int = ctl.twist_to_wheels(v_cmd, omega_cmd, yaw_rate, yaw_int, TIMESTEP, cfg.control)
             data = data.replace(ctrl=wheels)
             prev_qpos, prev_qvel = data.qpos, data.qvel
@@ -305,12 +330,12 @@ class RoughTerrainEnv:
                                 qacc_warmstart=jnp.where(diverged, 0.0, data.qacc_warmstart))
             sample = jnp.where(diverged, 0.0, self.read_sample(data))
             window = jnp.concatenate([window[1:], sample[None].astype(window.dtype)])
-            rpy = sample[9:12]
+            rpy = sample[_ROLL:_YAW + 1]
             q = data.qpos[3:7]
             rollover = (jnp.max(jnp.abs(rpy[:2])) > jnp.deg2rad(cfg.rollover_deg)) | (
-                ctl.up_z_from_quat(q) < cfg.rollover_up_z)
+                geo.up_z_from_quat(q) < cfg.rollover_up_z)
             collision = data.sensordata[self._ids["chassis_contact"]] > 0
-            ground = sample[20]
+            ground = sample[_GROUND_SPEED]
             # Wheels spinning against an obstacle shake the body, so the stall test uses a 0.25 s moving
             # average of the ground speed rather than the instantaneous one.
             ground_avg = ground_avg + (ground - ground_avg) * (TIMESTEP / 0.25)
@@ -322,17 +347,18 @@ class RoughTerrainEnv:
             failed = failed | now
             dist = dist + ground * TIMESTEP
             samples = jnp.minimum(samples + 1, window.shape[0])
-            return (data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg), data.qpos[:3]
+            out = _Substep(data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg)
+            return out, data.qpos[:3]
 
-        carry = (state.data, state.obs["proprio"], state.obs["samples"], info["failed"], info["failure_time"],
-                 info["stall_timer"], info["time"], state.metrics["distance"], info["yaw_integral"],
-                 info["ground_speed_avg"])
+        carry = _Substep(state.data, state.obs["proprio"], state.obs["samples"], info["failed"],
+                         info["failure_time"], info["stall_timer"], info["time"], state.metrics["distance"],
+                         info["yaw_integral"], info["ground_speed_avg"])
         carry, positions = jax.lax.scan(substep, carry, None, length=cfg.substeps)
         data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
 
         route = info["route"]
         pose = self.pose(data)
-        s_new, _, _ = ctl.project_on_polyline(self.ref_points[route], self.ref_counts[route], pose[:2])
+        s_new, _, _ = geo.project_on_polyline(self.ref_points[route], pose[:2], self.ref_counts[route], jnp)
         reward = s_new - info["route_s"]
         timeout = t >= cfg.episode_seconds - 0.5 * TIMESTEP  # half a step: the float32 clock drifts
         final_goal = self.goal_points[route, self.goal_counts[route] - 1]

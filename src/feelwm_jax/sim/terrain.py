@@ -12,7 +12,6 @@ minimum y, which is MuJoCo's hfield layout.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +19,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from feelwm_jax.paths import envs_dir
+from feelwm_jax.geometry import project_on_polyline
 from feelwm_jax.sim import scenery as scenery_mod
+from feelwm_jax.sim.routes import all_route_lines, routes_in_world
+from feelwm_jax.sim.spec import SpecError, read_spec
 
 # What each hazard type needs, checked at load time so that a malformed spec names its field.
 _HAZARD_FIELDS: dict[str, tuple[str, ...]] = {
@@ -35,10 +36,6 @@ _HAZARD_FIELDS: dict[str, tuple[str, ...]] = {
     "rock": ("pos", "radius"),
     "log": ("start", "end", "radius"),
 }
-
-
-class SpecError(ValueError):
-    """A world or route spec with a missing or malformed field; the message names file and field."""
 
 
 @dataclass(frozen=True)
@@ -103,29 +100,6 @@ def bilinear(grid, origin, resolution, x, y, xp=np):
 
 
 # ----------------------------------------------------------------------------------------------- spec
-
-
-def list_specs(kind: str) -> list[str]:
-    """Names of the specs in ``envs/<kind>/`` (kind: "worlds" or "routes")."""
-    return sorted(p.stem for p in (envs_dir() / kind).glob("*.json"))
-
-
-def read_spec(kind: str, name_or_path: str, what: str) -> tuple[dict, Path]:
-    """The JSON of a spec given by name (``envs/<kind>/NAME.json``) or path; a clear error for an unknown
-    name (listing the valid ones) or a file that is not JSON."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = envs_dir() / kind / f"{name_or_path}.json"
-        if not path.exists():
-            raise SpecError(f"unknown {what} {name_or_path!r}; valid: {', '.join(list_specs(kind))}")
-    try:
-        return json.loads(path.read_text()), path
-    except json.JSONDecodeError as e:
-        raise SpecError(f"{path}: not valid JSON ({e})") from e
-
-
-def list_worlds() -> list[str]:
-    return list_specs("worlds")
 
 
 def load_world_spec(name_or_path: str) -> tuple[dict, Path]:
@@ -306,7 +280,7 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
 
     h = h.astype(np.float32)
     origin = (0.0, 0.0)
-    ground = lambda x, y: float(bilinear(h, origin, res, np.float64(x), np.float64(y)))  # noqa: E731
+    ground = lambda x, y: float(bilinear(h, origin, res, np.float64(x), np.float64(y)))
     geoms = []
     for kind, where, r in obstacles:
         if kind == "rock":
@@ -348,8 +322,6 @@ def generate(spec: dict, seed: int = 0) -> Terrain:
 
 
 def _route_lines(world: str, reference_only: bool = False) -> list[np.ndarray]:
-    from feelwm_jax.sim.routes import all_route_lines, routes_in_world
-
     if reference_only:
         return [np.asarray(r.reference) for r in routes_in_world(world)]
     return all_route_lines(world)
@@ -364,7 +336,7 @@ def _place_trees(rng, hz, spec, ground) -> list[Obstacle]:
     while len(trees) < int(hz["count"]) and tries < 5000:
         tries += 1
         x, y = rng.uniform(x0 + 1, x1 - 1), rng.uniform(1, sy - 1)
-        if any(_dist_to_polyline(np.array([x, y]), line) < hz["keep_clear"] for line in lines):
+        if any(project_on_polyline(line, np.array([x, y]))[2] < hz["keep_clear"] for line in lines):
             continue
         if any(np.hypot(x - t.pos[0], y - t.pos[1]) < 2.0 for t in trees):
             continue
@@ -372,14 +344,6 @@ def _place_trees(rng, hz, spec, ground) -> list[Obstacle]:
         trees.append(Obstacle("capsule", (x, y, ground(x, y) + half - 0.2), (r, half), (0, 0, 0),
                               (0.30, 0.21, 0.12, 1)))
     return trees
-
-
-def _dist_to_polyline(p: np.ndarray, line: np.ndarray) -> float:
-    a, b = line[:-1], line[1:]
-    d = b - a
-    t = np.clip(((p - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
-    proj = a + t[:, None] * d
-    return float(np.min(np.hypot(*(proj - p).T)))
 
 
 def _slope_deg(h, res) -> np.ndarray:
@@ -400,7 +364,7 @@ def _paint_texture(h, rough, slope, ditch, base, tex_res, rng) -> np.ndarray:
     [ty, tx, 3] (grass shades, dirt patches, trails): brown-grey gravel where it is rough, bare dirt on
     steep slopes, dark mud in ditches, hill-shaded so relief reads."""
     ty, tx = base.shape[:2]
-    up = lambda a: cv2.resize(a.astype(np.float32), (tx, ty), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    up = lambda a: cv2.resize(a.astype(np.float32), (tx, ty), interpolation=cv2.INTER_LINEAR)
     hh, rr, ss = up(h), up(rough), up(slope)
     dd = up(ditch.astype(np.float32))
     gravel = np.array([0.55, 0.50, 0.42])

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from feelwm_jax.batch import Batch
-from feelwm_jax.config import ACTION_DIM, ModelConfig
+from feelwm_jax.config import ModelConfig
+from feelwm_jax.schema import ACTION_DIM
 
 SAMPLE_RATE_HZ = 100.0
 
@@ -57,6 +58,9 @@ class SyntheticSource:
         """The batch for ``step``; ``stream`` > 0 gives held-out batches (evaluation)."""
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(self.seed), 1 + stream), step)
         return self._generate(jax.random.split(key, self.batch_size))
+
+    def describe(self) -> dict:
+        return {"kind": "synthetic", "seed": self.seed}
 
     def iterate(self, start_step: int = 0) -> Iterator[Batch]:
         step = start_step

@@ -15,7 +15,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from feelwm_jax.eval import say
+from feelwm_jax import encoders
+from feelwm_jax.config import get_preset
+from feelwm_jax.data.collect import collect
+from feelwm_jax.data.dataset import build_dataset
+from feelwm_jax.eval import pipeline, say
+from feelwm_jax.eval.goals import GOAL_SPACING_M
+from feelwm_jax.eval.report import format_table
+from feelwm_jax.sim.routes import load_route, section
 
 
 @dataclass(frozen=True)
@@ -33,19 +40,11 @@ class DemoConfig:
     episodes: int = 2  # per method
     candidates: int = 16
     iterations: int = 1
-    goal_spacing_m: float = 5.0  # eval.goals.GOAL_SPACING_M
+    goal_spacing_m: float = GOAL_SPACING_M
     seed: int = 0
 
 
 def run_demo(cfg: DemoConfig, log=say) -> dict:
-    from feelwm_jax import encoders
-    from feelwm_jax.config import get_preset
-    from feelwm_jax.data.collect import collect
-    from feelwm_jax.data.dataset import build_dataset
-    from feelwm_jax.eval import pipeline
-    from feelwm_jax.eval.report import format_table
-    from feelwm_jax.sim.routes import load_route, section
-
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
@@ -113,8 +112,8 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    d = sub.add_parser("demo", help="the main job end to end on the embedded default (< 20 min on a 2-core CPU)")
+def register(add) -> None:
+    d = add(('demo',))
     d.add_argument("--out", default=None, help=f"run folder (default {DemoConfig.out}; rerun to reuse stages)")
     d.add_argument("--route", default=None, help=f"route to evaluate on (default {DemoConfig.route})")
     d.add_argument("--episodes", type=int, default=None, help=f"episodes per method (default {DemoConfig.episodes})")

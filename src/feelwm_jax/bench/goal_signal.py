@@ -10,7 +10,7 @@ similarity prefers the candidate that ends nearest the goal. This measures that 
   ``arc_speed``, yaw rates evenly spaced over +-``yaw_rate_max``, for ``arc_seconds``: by default the
   planner's prior speed, its yaw-rate limit and its 3.4 s horizon) are scored against the goal image,
   the view on the line ``d`` metres further along it (facing the point ``goal_lookahead_m`` beyond, as
-  the reference follower that records goal images faces its pursuit point), with ``plan.goal_score``.
+  the reference follower that records goal images faces its pursuit point), with ``similarity.goal_score``.
   Per goal distance d: ``within_one`` (the best-scored arc is within one arc of the arc whose end is
   nearest the goal), ``regret_m`` (the chosen end's distance to the goal minus the nearest end's) and the
   same for a uniformly random choice (``chance_*``).
@@ -39,9 +39,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax import encoders, similarity
 from feelwm_jax import plan as plan_mod
-from feelwm_jax.encoders import preprocess
+from feelwm_jax.bench.timing import machine
+from feelwm_jax.encoders import conv, patch, preprocess
 from feelwm_jax.eval import say
+from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
+from feelwm_jax.sim.routes import as_route
+from feelwm_jax.sim.terrain import load_world_spec
+from feelwm_jax.sim.views import ViewRenderer
 
 
 @dataclass(frozen=True)
@@ -98,7 +104,7 @@ def line_pose(points, s, lookahead: float = 1.2) -> np.ndarray:
     stretch). s [...] -> [..., 3]."""
     pts, cum = _line(points)
     s = np.clip(np.asarray(s, np.float64), 0.0, cum[-1])
-    at = lambda q: np.stack([np.interp(q, cum, pts[:, 0]), np.interp(q, cum, pts[:, 1])], -1)  # noqa: E731
+    at = lambda q: np.stack([np.interp(q, cum, pts[:, 0]), np.interp(q, cum, pts[:, 1])], -1)
     b = at(np.minimum(s + lookahead, cum[-1]))
     a = at(np.minimum(s, cum[-1] - lookahead))
     return np.concatenate([at(s), np.arctan2(b[..., 1] - a[..., 1], b[..., 0] - a[..., 0])[..., None]], -1)
@@ -187,7 +193,7 @@ def render_route_views(renderer, route, cfg: GoalSignalConfig) -> RouteViews:
     parts = [ends.reshape(-1, 3), valid_goals.reshape(-1, 3), sweep.reshape(-1, 3), sweep_goal,
              a_ends.reshape(-1, 3), np.nan_to_num(a_goals, nan=0.0)]
     rgb, depth = renderer.render_many(np.concatenate(parts))
-    split = lambda a: np.split(a, np.cumsum([len(p) for p in parts[:-1]]))  # noqa: E731
+    split = lambda a: np.split(a, np.cumsum([len(p) for p in parts[:-1]]))
     (er, gr, sr, sgr, ar, agr), (ed, gd, sd, sgd, ad, agd) = split(rgb), split(depth)
     frame = rgb.shape[1:]
     missing = np.isnan(goals[..., 0])
@@ -228,9 +234,9 @@ def encode_views(encoder, rgb, depth, batch: int = 256) -> np.ndarray:
 
 @functools.cache
 def _scorer(objective: str):
-    """Jitted ``plan.goal_score`` over a leading axis of (candidates [..., A, N, E], goal [..., N, E]) pairs,
+    """Jitted ``similarity.goal_score`` over a leading axis of (candidates [..., A, N, E], goal [..., N, E]) pairs,
     one per objective (built once, shared by every measurement)."""
-    return jax.jit(jax.vmap(lambda t, g: plan_mod.goal_score(t, g, objective)))
+    return jax.jit(jax.vmap(lambda t, g: similarity.goal_score(t, g, objective)))
 
 
 def _best(sims: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -327,9 +333,6 @@ def training_views(seeds, repeats: int, routes, env_cfg=None, batch: int = 128, 
     """Views for fitting encoders: on each terrain seed (never the evaluation's), ``repeats`` passes over
     every route with their own pose draws, wider pose noise, arc speeds cycling 0.5 / 1.0 / 0.7 m/s and
     approach goals cycling 5 / 3 / 4 m ahead."""
-    from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.views import ViewRenderer
 
     out, t0 = [], time.perf_counter()
     for seed in seeds:
@@ -433,9 +436,6 @@ def _summary(row: dict) -> str:
 
 
 def _fitted_pca(kind: str, grid: int, dim: int, views: list[RouteViews], tmpdir) -> object:
-    from feelwm_jax import encoders
-    from feelwm_jax.encoders import patch
-
     rgb = np.concatenate([v.end_rgb.reshape(-1, *v.end_rgb.shape[-3:]) for v in views])
     depth = np.concatenate([v.end_depth.reshape(-1, *v.end_depth.shape[-2:]) for v in views])
     cfg = patch.PatchConfig(kind=kind, image_size=rgb.shape[1], grid=grid, dim=dim)
@@ -453,12 +453,6 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
     routes of terrain seed ``eval_seed`` (module docstring); fitted PCAs are fitted on views of
     ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder)."""
     import tempfile
-
-    from feelwm_jax import encoders
-    from feelwm_jax.benchmarking import machine
-    from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
-    from feelwm_jax.sim.routes import as_route
-    from feelwm_jax.sim.views import ViewRenderer
 
     cfg = cfg or GoalSignalConfig.from_planner(plan_mod.PlannerConfig())
     env_cfg = dataclasses.replace(env_cfg or EnvConfig(), terrain_seed=eval_seed)
@@ -526,10 +520,6 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     import hashlib
     import json
 
-    from feelwm_jax.encoders import conv
-    from feelwm_jax.sim.env import EnvConfig
-    from feelwm_jax.sim.terrain import load_world_spec
-
     conv_cfg, fit_cfg = conv_cfg or conv.ConvConfig(), fit_cfg or conv.FitConfig()
     env_cfg = env_cfg or EnvConfig()
     if env_cfg.camera_size != (conv_cfg.image_size, conv_cfg.image_size):
@@ -546,7 +536,7 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     sample = arcs.sampler(fit_cfg.batch, fit_cfg.seed)
     if approach:  # steps alternate: where to turn (arcs), how far to drive (approach)
         samplers = (sample, groups.sampler(fit_cfg.batch, fit_cfg.seed + 1))
-        sample = lambda i: samplers[i % 2](i // 2)  # noqa: E731
+        sample = lambda i: samplers[i % 2](i // 2)
     params, losses = conv.fit(sample, conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
     meta = {"terrain_seeds": [int(s) for s in seeds], "repeats": repeats, "routes": list(routes),
