@@ -17,7 +17,7 @@ from feelwm_jax import encoders, parallel, plan
 from feelwm_jax.bench import closed_loop as closed_loop_bench
 from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
 from feelwm_jax.cli import UserError
-from feelwm_jax.config import PRESETS
+from feelwm_jax.config import PRESETS, get_preset
 from feelwm_jax.encoders import conv
 from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
@@ -28,6 +28,7 @@ from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_que
 from feelwm_jax.eval.physical import evaluate_physical
 from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
+from feelwm_jax.schema import PROPRIO_CHANNELS
 from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import load_route, section
 
@@ -42,12 +43,9 @@ def cmd_eval_closed_loop(args) -> int:
         if models:
             encoder, stats = shared_encoder(models)
         else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
-            from feelwm_jax.bench.encoders import PRESET_SIZES
-            from feelwm_jax.schema import PROPRIO_CHANNELS
-
-            grid, dim = PRESET_SIZES["cpu"]
+            sizes = encoders.options_for(get_preset("cpu").model)  # the cpu preset's token grid and width
             encoder = encoders.load(args.encoder, args.encoder_weights,
-                                    **({"grid": grid, "dim": dim} if args.encoder != encoders.CONV else {}))
+                                    **(sizes if args.encoder != encoders.CONV else {}))
             stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
