@@ -12,7 +12,7 @@ import pytest
 
 from feelwm_jax import encoders, model, plan
 from feelwm_jax.config import get_preset
-from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig, Method
+from feelwm_jax.eval.closed_loop import PLAN_INFO, ClosedLoop, LoopConfig, Method
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
@@ -166,6 +166,21 @@ def test_log_gives_every_metric(loop_run):
     assert agg["n"] == WORLDS[0]
     for key in ("success", "progress", "roughness", "yaw_vibration", "rollover", "collision", "stall"):
         assert key in agg and agg[key]["low"] <= agg[key]["mean"] <= agg[key]["high"]
+
+
+def test_log_carries_what_each_executed_plan_predicted(loop_run):
+    """PLAN_INFO per step: the model's plans predict a similarity, a risk and a risk spread over candidates;
+    the oracle has no risk; controllers have no plan; a plan's values hold until the next replan."""
+    _, _, _, _, log, _ = loop_run
+    sim, risk, spread = (log[k] for k in PLAN_INFO)  # [STEPS, B]
+    m, oracle, controllers = slice(0, WORLDS[0]), B - 1, slice(WORLDS[0], WORLDS[0] + 2)
+    assert np.all(np.abs(sim[:, m]) <= 1.0) and np.all((risk[:, m] > 0) & (risk[:, m] < 1))
+    assert np.all(spread[:, m] >= 0) and np.all(spread[:, m] < 1)  # at random init about 0 (test_plan checks it)
+    assert np.all(sim[:, oracle] != 0) and np.all(risk[:, oracle] == 0) and np.all(spread[:, oracle] == 0)
+    assert all(np.all(log[k][:, controllers] == 0) for k in PLAN_INFO)
+    for k in PLAN_INFO:  # one plan for steps 0-3, a new one at step 4
+        np.testing.assert_array_equal(log[k][1:4], np.repeat(log[k][:1], 3, 0))
+    assert not np.allclose(sim[4, m], sim[0, m])
 
 
 def test_oracle_rollout_renders_the_true_endpoint_views(loop_run):

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from feelwm_jax.eval.closed_loop import PLAN_INFO
 from feelwm_jax.eval.episodes import EpisodeTrace, RouteResult
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
@@ -44,7 +45,8 @@ def make_trace(route, method, episode, frac, end, kind, sigma, frames):
         channel = [x["name"] for x in METHODS].index(method)
         rgb[..., channel] = (np.arange(t) * 2 % 256)[:, None, None]
     return EpisodeTrace(method, episode, 0, np.array([*path[0], yaw[0]], np.float32), poses, acc,
-                        np.zeros(t, np.int64), np.zeros((t, 4)), end, failure, m, rgb)
+                        np.zeros(t, np.int64), np.zeros((t, 4)), end, failure, m, rgb,
+                        np.linspace(0, 1, 3 * t, dtype=np.float32).reshape(t, 3))
 
 
 def make_result(name, methods, episodes, video):
@@ -112,6 +114,9 @@ def test_traces_file_holds_every_episode_step_by_step(report, results):
                 np.testing.assert_allclose(z["start_pose"][i], t.start_pose, atol=1e-6)
                 assert np.isnan(z["poses"][i, n:]).all() and (z["goal_index"][i, n:] == -1).all()
                 np.testing.assert_array_equal(z["goal_index"][i, :n], t.goal_index)
+                np.testing.assert_array_equal(z["plan_info"][i, :n], t.plan_info)
+                assert np.isnan(z["plan_info"][i, n:]).all()
+            assert tuple(z["plan_info_names"]) == PLAN_INFO
 
 
 def test_trajectory_map_is_cropped_and_colored_per_method(results, terrain, monkeypatch, tmp_path):

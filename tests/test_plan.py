@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from feelwm_jax import candidates, config, model, plan, planner_model
+from feelwm_jax import candidates, config, model, plan, planner_model, similarity
 
 # Toy world: the pose (x, y, psi) integrates the body-frame pose changes; every patch token is an
 # RBF code of the (x, y) position, so cosine similarity to the goal's tokens peaks at the goal.
@@ -76,6 +76,25 @@ def test_risk_term_steers_around_the_hazard(toy_planner):
     assert dist(careful) > RADIUS, "lambda_fail = 1 should avoid the hazard"
     assert float(careful.elite_risk[-1].mean()) < float(straight.elite_risk[-1].mean())
     assert np.linalg.norm(_trajectory(careful)[-1] - np.asarray(GOAL_XY)) < 0.6
+
+
+def test_plan_reports_the_spread_of_both_terms_over_its_candidates():
+    """Plan.goal_spread / risk_spread: the std over the first iteration's candidates of s_goal and r_fail,
+    recomputed here from the same draws; zeros of risk spread for a goal-only model."""
+    cfg = plan.PlannerConfig(num_candidates=32, iterations=2)
+    key = jax.random.key(3)
+    p = plan.plan(toy_rollout, START, tokens_at(GOAL_XY), key, 1.0, cfg)
+    mean0, std0 = jnp.broadcast_to(jnp.asarray(cfg.prior_mean), (8, 3)), jnp.asarray(cfg.prior_std)
+    rates = jnp.clip(mean0 + std0 * plan.sampling_noise(key, cfg)[0], jnp.asarray(cfg.rate_low),
+                     jnp.asarray(cfg.rate_high))
+    out = toy_rollout(START, plan.to_actions(rates, cfg))
+    s_goal = similarity.goal_score(out.final_tokens, tokens_at(GOAL_XY), cfg.goal_objective)
+    np.testing.assert_allclose(float(p.goal_spread[0]), float(jnp.std(s_goal)), rtol=1e-4)
+    np.testing.assert_allclose(float(p.risk_spread[0]), float(jnp.std(out.risk.mean(-1))), rtol=1e-4)
+    assert float(p.risk_spread[0]) > 0  # some candidates cross the hazard
+    goal_only = plan.plan(lambda s, a: toy_rollout(s, a)._replace(risk=None), START, tokens_at(GOAL_XY), key, 1.0,
+                          cfg)
+    assert p.risk_spread.shape == (2,) and np.all(np.asarray(goal_only.risk_spread) == 0)
 
 
 def test_affine_change_of_risk_leaves_the_plan_unchanged():

@@ -106,6 +106,10 @@ class Plan(NamedTuple):
     elite_goal_similarity: jax.Array  # [I, M] their s_goal
     elite_risk: jax.Array  # [I, M] their r_fail (zeros for a goal-only model)
     nan_fraction: jax.Array  # [I] share of candidates whose score was NaN (ranked last)
+    goal_spread: jax.Array  # [I] std of s_goal over the candidates (what the z-score divides by)
+    # [I] std of r_fail over the candidates (zeros for a goal-only model): below PlannerConfig.risk_std_floor
+    # the risk term is damped, above it the risk weighs as much as the goal
+    risk_spread: jax.Array
 
 
 def standardize(x: jax.Array, std_floor: float = 0.0) -> jax.Array:
@@ -224,7 +228,8 @@ def plan_batch(
         elites = rates[idx]  # [M, H, 3]
         mean = jnp.mean(elites, axis=0)
         std = jnp.maximum(jnp.std(elites, axis=0), floor)
-        return mean, std, (top, s_goal[idx], r_fail[idx], jnp.mean(is_nan.astype(jnp.float32)))
+        return mean, std, (top, s_goal[idx], r_fail[idx], jnp.mean(is_nan.astype(jnp.float32)), jnp.std(s_goal),
+                           jnp.std(r_fail))
 
     def iteration(carry, noise):  # noise [B, K, H, 3]
         mean, std = carry
@@ -240,9 +245,9 @@ def plan_batch(
 
     noise = jnp.moveaxis(jax.vmap(lambda k: sampling_noise(k, cfg))(keys), 1, 0)  # [I, B, K, H, 3]
     _, per_iter = jax.lax.scan(iteration, (mean0, std0), noise)
-    means, stds, tops, goals, risks, nans = (jnp.moveaxis(x, 0, 1) for x in per_iter)  # [B, I, ...]
+    means, stds, *info = (jnp.moveaxis(x, 0, 1) for x in per_iter)  # [B, I, ...]
     final = means[:, -1]  # the mean of the final elite set
-    return Plan(to_actions(final, cfg), final, means, stds, tops, goals, risks, nans)
+    return Plan(to_actions(final, cfg), final, means, stds, *info)
 
 
 def plan(

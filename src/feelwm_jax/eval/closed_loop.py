@@ -48,6 +48,15 @@ from feelwm_jax.sim.views import ViewRenderer
 
 METHOD_KINDS = ("model", "reference", "straight", "oracle")
 PLANNED = ("model", "oracle")  # kinds that execute a CEM plan
+# What each world's current plan expected (logged per step, for diagnosis): its final elites' mean predicted
+# goal similarity and failure risk, and the std of the risk over the final iteration's candidates.
+PLAN_INFO = ("plan_goal_similarity", "plan_risk", "plan_risk_spread")
+
+
+def plan_info(plan: plan_mod.Plan) -> jax.Array:
+    """PLAN_INFO [B, 3] of a batched Plan (its last iteration)."""
+    return jnp.stack([plan.elite_goal_similarity[:, -1].mean(-1), plan.elite_risk[:, -1].mean(-1),
+                      plan.risk_spread[:, -1]], -1)
 
 _ACC_Z = PROPRIO_CHANNELS.index("acc_z")
 
@@ -100,6 +109,7 @@ class LoopState(NamedTuple):
     goal_index: jax.Array  # [B]
     plan_rates: jax.Array  # [B, H, 3] the current plan (warm start of the next)
     plan_step: jax.Array  # [B] control steps since that world's plan was made (the plan step it executes)
+    plan_info: jax.Array  # [B, 3] that plan's PLAN_INFO (zeros for a controller)
     step: jax.Array  # [] control steps since the loop started
     key: jax.Array
 
@@ -247,7 +257,8 @@ class ClosedLoop:
         b, h = self.benv.num_worlds, len(self.pcfg.step_durations_s)
         rates = jnp.broadcast_to(jnp.asarray(self.pcfg.prior_mean, jnp.float32), (b, h, 3))
         return LoopState(env_state, ctx_t, ctx_p, ctx_pose, jnp.zeros(b, jnp.int32), rates,
-                         jnp.zeros(b, jnp.int32), jnp.zeros((), jnp.int32), key)
+                         jnp.zeros(b, jnp.int32), jnp.zeros((b, len(PLAN_INFO)), jnp.float32),
+                         jnp.zeros((), jnp.int32), key)
 
     def model_contexts(self, params, mcfg: ModelConfig, ls: LoopState, sl: slice = slice(None)):
         """The planner's encoded context (``planner_model.ModelContext`` [n...]) of worlds ``sl`` for one model."""
@@ -265,7 +276,7 @@ class ClosedLoop:
         n = self.worlds[i]
         goal = self.current_goal_tokens(ls.goal_index[sl], sl)
         result = self.planners[i](params, ctx, goal, jax.random.split(key, n), m.lambda_fail, warm[sl])
-        return result.rates
+        return result.rates, plan_info(result)
 
     def _oracle_rollout(self, poses, actions):
         return self._on_every_device(lambda p, a: endpoint_views(self.oracle_views, self.encoder, p, a))(poses, actions)
@@ -276,21 +287,22 @@ class ClosedLoop:
         pose = pose3(ls.env.obs["pose"][sl])
         result = plan_mod.plan_batch(self._oracle_rollout, pose, goal, jax.random.split(key, n), 0.0, self.pcfg,
                                      warm[sl])
-        return result.rates
+        return result.rates, plan_info(result)
 
     def _replan(self, params, ls: LoopState, key, new_ep):
-        """Fresh plans [B, H, 3] for every planned world, warm started by ``warm_start`` (a world whose episode
-        starts now starts from the action prior: its old plan is another episode's)."""
+        """Fresh plans [B, H, 3] and their PLAN_INFO [B, 3] for every planned world, warm started by
+        ``warm_start`` (a world whose episode starts now starts from the action prior: its old plan is
+        another episode's)."""
         warm = warm_start(ls.plan_rates, ls.plan_step, new_ep, self.pcfg, self.cfg.warm_start_keep,
                           self.env.cfg.control_dt)
-        rates = ls.plan_rates
+        rates, info = ls.plan_rates, ls.plan_info
         keys = jax.random.split(key, len(self.methods))
         for i, m in enumerate(self.methods):
-            if m.kind == "model":
-                rates = rates.at[self.slices[i]].set(self._replan_method(i, params[i], ls, keys[i], warm))
-            elif m.kind == "oracle":
-                rates = rates.at[self.slices[i]].set(self._replan_oracle(i, ls, keys[i], warm))
-        return rates
+            if m.kind in PLANNED:
+                r, inf = (self._replan_method(i, params[i], ls, keys[i], warm) if m.kind == "model"
+                          else self._replan_oracle(i, ls, keys[i], warm))
+                rates, info = rates.at[self.slices[i]].set(r), info.at[self.slices[i]].set(inf)
+        return rates, info
 
     def _controller_actions(self, state: State, goal_index):
         """Actions [B, 4] of the reference-line follower and of straight-to-goal, for every world."""
@@ -310,8 +322,8 @@ class ClosedLoop:
         whose episode ended, ``act`` (plan or control, then advance the physics), ``observe`` the result."""
         key, k_plan = jax.random.split(ls.key)
         ls, new_ep = self.restart(ls)
-        state, action, rates, plan_step = self.act(params, ls, new_ep, k_plan)
-        return self.observe(ls, state, action, rates, plan_step, key)
+        state, action, rates, plan_step, info = self.act(params, ls, new_ep, k_plan)
+        return self.observe(ls, state, action, rates, plan_step, info, key)
 
     def restart(self, ls: LoopState):
         """Worlds whose last step ended an episode start the next one (``env.reset_done``, the one place
@@ -330,7 +342,7 @@ class ClosedLoop:
 
     def act(self, params, ls: LoopState, new_ep, key):
         """Each world's action (its method's plan step or controller) and the physics advanced by it.
-        Returns (env state, action [B, 4], plan rates [B, H, 3], plan step [B])."""
+        Returns (env state, action [B, 4], plan rates [B, H, 3], plan step [B], plan info [B, 3])."""
         state = ls.env
         # Every world replans every replan_every steps; a world restarted between two replans gets its own
         # plan at once (the whole batch is replanned and only it takes the result; restarts are rare) and
@@ -338,11 +350,12 @@ class ClosedLoop:
         k = ls.step % self.cfg.replan_every
         take = (k == 0) | (new_ep & self.planned)  # a restarted controller world needs no plan
         if any(m.kind in PLANNED for m in self.methods):
-            fresh = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, key, new_ep),
-                                 lambda: ls.plan_rates)
+            fresh, fresh_info = jax.lax.cond(jnp.any(take), lambda: self._replan(params, ls, key, new_ep),
+                                             lambda: (ls.plan_rates, ls.plan_info))
         else:
-            fresh = ls.plan_rates
+            fresh, fresh_info = ls.plan_rates, ls.plan_info
         rates = jnp.where(take[:, None, None], fresh, ls.plan_rates)
+        info = jnp.where(take[:, None], fresh_info, ls.plan_info)
         plan_step = jnp.where(take, 0, ls.plan_step)
         planned = plan_mod.to_actions(rates, self.pcfg)[jnp.arange(self.benv.num_worlds), plan_step]
         action = planned
@@ -352,9 +365,9 @@ class ClosedLoop:
             reference, straight_id = METHOD_KINDS.index("reference"), METHOD_KINDS.index("straight")
             action = jnp.where(kid == reference, ref, jnp.where(kid == straight_id, straight, planned))
         state = self._on_every_device(jax.vmap(self.env.advance))(state, action)
-        return state, action, rates, plan_step
+        return state, action, rates, plan_step, info
 
-    def observe(self, ls: LoopState, state: State, action, rates, plan_step, key):
+    def observe(self, ls: LoopState, state: State, action, rates, plan_step, info, key):
         """The new frame into every context, goals advanced, and the step's log. Returns (loop state, log)."""
         env = self.env
         tokens, proprio, rgb = self.encode_views(state)
@@ -364,11 +377,12 @@ class ClosedLoop:
                                                                 self.cfg.pass_corridor))(
             ls.goal_index, xy_yaw[:, :2], self.goal_xy[self.goal_route], self.n_goals[self.goal_route])
         ls = LoopState(state, push(ls.tokens, tokens), push(ls.proprio, proprio), push(ls.poses, xy_yaw),
-                       goal_index, rates, plan_step + 1, ls.step + 1, key)
+                       goal_index, rates, plan_step + 1, info, ls.step + 1, key)
         log = {"pose": state.obs["pose"], "action": action, "done": state.done, "failed": state.info["failed"],
                "failure_time": state.info["failure_time"], "goal_index": goal_index,
                "acc_z": state.obs["proprio"][:, -env.cfg.substeps:, _ACC_Z], "episode": state.info["episode"],
-               "arrived": state.info["arrived"], "time": state.info["time"], "plan_rates": rates}
+               "arrived": state.info["arrived"], "time": state.info["time"], "plan_rates": rates,
+               **{name: info[:, j] for j, name in enumerate(PLAN_INFO)}}
         if self.video_worlds:
             log["rgb"] = rgb[jnp.asarray(self.video_worlds)]
         return ls, log

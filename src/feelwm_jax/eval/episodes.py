@@ -19,7 +19,7 @@ import numpy as np
 from feelwm_jax import parallel
 from feelwm_jax import plan as plan_mod
 from feelwm_jax.eval import say
-from feelwm_jax.eval.closed_loop import ClosedLoop, LoopConfig
+from feelwm_jax.eval.closed_loop import PLAN_INFO, ClosedLoop, LoopConfig
 from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
@@ -45,6 +45,7 @@ class EpisodeTrace:
     failure: dict | None  # {"kind", "time", "x", "y"} of the first failure
     metrics: dict
     frames: np.ndarray | None = None  # [T, H, W, 3] for the video worlds
+    plan_info: np.ndarray | None = None  # [T, 3] closed_loop.PLAN_INFO of the plan executed at each step
 
 
 @dataclass
@@ -175,8 +176,10 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
         frames = None
         if w in video:
             frames = cat["rgb"][sl, video.index(w)]
+        info = np.stack([cat[k][sl, w] for k in PLAN_INFO], -1)
         traces.append(EpisodeTrace(names[w], e, w, world_starts[w], cat["pose"][sl, w], cat["acc_z"][sl, w].reshape(-1),
-                                   cat["goal_index"][sl, w], cat["action"][sl, w], end, failure, metrics, frames))
+                                   cat["goal_index"][sl, w], cat["action"][sl, w], end, failure, metrics, frames,
+                                   info))
     agg = {m.name: aggregate([t.metrics for t in traces if t.method == m.name]) for m in methods}
     wall = time.perf_counter() - t0
     info = {"worlds": b, "control_steps": steps, "wall_s": round(wall, 1), "compile_s": round(compile_s or 0, 1),

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from feelwm_jax.eval.closed_loop import PLAN_INFO
 from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.drive import write_video
 from feelwm_jax.sim.routes import load_route
@@ -363,23 +364,28 @@ def write_paired_video(r, path, scale: int = 4) -> Path | None:
 def write_traces(r, path) -> Path:
     """Every episode of route result ``r`` step by step, in one compressed ``.npz``: ``method`` and
     ``episode`` [E], ``length`` [E] (steps), ``poses`` [E, T, 6] (post-step x, y, z, roll, pitch, yaw at
-    t = dt, 2 dt, ...), ``actions`` [E, T, 4] and ``goal_index`` [E, T], padded past ``length`` with NaN
-    (poses, actions) and -1 (goal_index); ``start_pose`` [E, 3]; ``dt`` (s)."""
+    t = dt, 2 dt, ...), ``actions`` [E, T, 4], ``goal_index`` [E, T] and ``plan_info`` [E, T, 3] (what the
+    executed plan predicted, ``closed_loop.PLAN_INFO``: zeros for a controller), padded past ``length`` with
+    NaN (poses, actions, plan_info) and -1 (goal_index); ``start_pose`` [E, 3]; ``dt`` (s)."""
     ts = list(r.traces)
     t_max = max((len(t.poses) for t in ts), default=0)
     poses = np.full((len(ts), t_max, 6), np.nan, np.float32)
     actions = np.full((len(ts), t_max, 4), np.nan, np.float32)
     goal_index = np.full((len(ts), t_max), -1, np.int32)
+    info = np.full((len(ts), t_max, len(PLAN_INFO)), np.nan, np.float32)
     for i, t in enumerate(ts):
         n = len(t.poses)
         poses[i, :n], actions[i, :n], goal_index[i, :n] = t.poses[:, :6], t.actions, t.goal_index
+        if t.plan_info is not None:
+            info[i, :n] = t.plan_info
     path = Path(path)
     tmp = path.with_name(path.stem + ".partial.npz")
     np.savez_compressed(tmp, method=np.array([t.method for t in ts], dtype=str),
                         episode=np.array([t.episode for t in ts], np.int32),
                         length=np.array([len(t.poses) for t in ts], np.int32),
                         start_pose=np.array([t.start_pose for t in ts], np.float32).reshape(len(ts), 3),
-                        poses=poses, actions=actions, goal_index=goal_index, dt=np.float32(_dt(ts[0]) if ts else 0))
+                        poses=poses, actions=actions, goal_index=goal_index, plan_info=info,
+                        plan_info_names=np.array(PLAN_INFO, dtype=str), dt=np.float32(_dt(ts[0]) if ts else 0))
     os.replace(tmp, path)
     return path
 
