@@ -183,3 +183,8 @@ def test_score_summary_shows_a_risk_term_that_steers_the_planner_aside():
     goal_only = cf._summaries(straight, risk, straight, turn, arc_true, arc_risk, arc_true, yaw, 0.1, 0.0)["score"]
     assert goal_only["heading_bias_rad"] == pytest.approx(0.0) and goal_only["arcs"]["bias_rad_s"] == 0.0
     assert "score" not in cf._summaries(straight, None, straight, turn, arc_true, None, arc_true, yaw, 0.1, 1.0)
+    # The risk's side preference is reported as such: lower on the left (negative), its mean per arc.
+    assert got["score"]["risk_turn_spearman"] < -0.5
+    np.testing.assert_allclose(got["score"]["arcs_risk"], 1e-4 * (yaw < 0.5), atol=1e-9)
+    graded = cf._summaries(straight, 0.01 + 1e-3 * turn, straight, turn, arc_true, arc_risk, arc_true, yaw, 0.1, 1.0)
+    assert graded["score"]["risk_turn_spearman"] == pytest.approx(1.0)

@@ -219,6 +219,12 @@ def _mean(x) -> float | None:
     return float(np.mean(x)) if np.size(x) else None
 
 
+def _mean_finite(x) -> float | None:
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else None
+
+
 def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: float = 0.1,
                     turn: np.ndarray | None = None) -> dict:
     """Spearman per state and the overlap of the predicted and true elite sets: [S, K] arrays. ``turn`` [S, K]:
@@ -252,13 +258,18 @@ def risk_summary(pred_risk: np.ndarray | None, failed: np.ndarray) -> dict:
 def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates, elite_fraction,
                lambda_fail, risk_std_floor: float = 0.0) -> dict:
     """ranking_summary + "arcs" of the predicted similarity, and the same under "score" for the planner's score
-    (with the risk's spread: std over each state's candidates, mean over states)."""
+    (with the risk's spread: std over each state's candidates, mean over states; whether the risk prefers a side:
+    ``risk_turn_spearman``, the mean over states of Spearman(predicted risk, candidate's heading change), and
+    ``arcs_risk``, the mean predicted risk of each constant-twist arc, in ``arcs``' yaw-rate order)."""
     out = {**ranking_summary(sim, true_sim, elite_fraction, turn), "arcs": arc_summary(arc_sim, arc_true, yaw_rates)}
     if risk is not None:
         score = lambda s, r: planner_score(s, r, lambda_fail, risk_std_floor)
         out["score"] = {**ranking_summary(score(sim, risk), true_sim, elite_fraction, turn),
                         "lambda_fail": lambda_fail, "risk_std_floor": risk_std_floor,
                         "risk_mean": float(np.mean(risk)), "risk_spread": float(np.mean(np.std(risk, axis=1))),
+                        "risk_turn_spearman": None if turn is None else _mean_finite(
+                            [spearman(r, t) for r, t in zip(risk, turn, strict=True)]),
+                        "arcs_risk": [round(float(x), 5) for x in np.mean(arc_risk, axis=0)],
                         "arcs": arc_summary(score(arc_sim, arc_risk), arc_true, yaw_rates)}
     return out
 
