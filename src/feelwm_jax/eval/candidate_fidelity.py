@@ -235,7 +235,7 @@ def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: 
     top_p, top_t = np.argsort(-pred_sim, axis=1)[:, :m], np.argsort(-true_sim, axis=1)[:, :m]
     overlap = [len(set(p) & set(t)) / m for p, t in zip(top_p, top_t, strict=True)]
     finite = rho[np.isfinite(rho)]
-    out = {"spearman": float(finite.mean()) if finite.size else None,
+    out = {"spearman": _mean_finite(rho),
            "spearman_median": float(np.median(finite)) if finite.size else None,
            "spearman_per_state": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
            "elite_overlap": float(np.mean(overlap)), "elite_overlap_chance": m / pred_sim.shape[1]}

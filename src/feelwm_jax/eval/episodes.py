@@ -176,10 +176,10 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
         frames = None
         if w in video:
             frames = cat["rgb"][sl, video.index(w)]
-        info = np.stack([cat[k][sl, w] for k in PLAN_INFO], -1)
+        plan_info = np.stack([cat[k][sl, w] for k in PLAN_INFO], -1)
         traces.append(EpisodeTrace(names[w], e, w, world_starts[w], cat["pose"][sl, w], cat["acc_z"][sl, w].reshape(-1),
                                    cat["goal_index"][sl, w], cat["action"][sl, w], end, failure, metrics, frames,
-                                   info))
+                                   plan_info))
     agg = {m.name: aggregate([t.metrics for t in traces if t.method == m.name]) for m in methods}
     wall = time.perf_counter() - t0
     info = {"worlds": b, "control_steps": steps, "wall_s": round(wall, 1), "compile_s": round(compile_s or 0, 1),
