@@ -7,8 +7,9 @@
      HAA ranges: left legs [-0.72, 0.49] rad, right legs [-0.49, 0.72] rad (positive moves a foot to +y); HFE
      and KFE +-9.42 rad. Angles in this file are in degrees (MJCF's default, as the world's other files), qpos
      and ctrl in radians.
-     Collision: only the feet (contype 1, conaffinity 1); the trunk, hips, thighs and shanks are visual and
-     falls are detected from orientation and height. -->
+     Collision: the feet (contype 1, conaffinity 1) stand on the terrain and obstacles; the trunk's boxes
+     (contype 2) touch only obstacles (a collision); hips, thighs and shanks are visual. Falls are detected from
+     orientation and height. -->
 <mujoco>
   <default>
     <default class="anymal">
@@ -30,9 +31,13 @@
     <body name="base" pos="0 0 0.56" childclass="anymal">
       <freejoint name="root"/>
       <inertial pos="0.0025 0 0.0502" mass="19.2" diaginertia="0.217 0.640 0.624"/>
-      <geom name="trunk" type="box" size="0.29 0.07 0.09" pos="0 0 0.03" rgba="0.85 0.35 0.1 1"/>
-      <geom name="trunk_front" type="box" size="0.06 0.12 0.07" pos="0.35 0 0.04" rgba="0.2 0.2 0.22 1"/>
-      <geom name="trunk_rear" type="box" size="0.06 0.12 0.07" pos="-0.35 0 0.04" rgba="0.2 0.2 0.22 1"/>
+      <!-- The trunk's boxes touch obstacles (contype 2: the world's rocks and trunks have conaffinity 3) but not
+           the terrain (conaffinity 5), as the Husky's chassis: any trunk contact is a collision. -->
+      <geom name="trunk" type="box" size="0.29 0.07 0.09" pos="0 0 0.03" rgba="0.85 0.35 0.1 1" contype="2"/>
+      <geom name="trunk_front" type="box" size="0.06 0.12 0.07" pos="0.35 0 0.04" rgba="0.2 0.2 0.22 1"
+            contype="2"/>
+      <geom name="trunk_rear" type="box" size="0.06 0.12 0.07" pos="-0.35 0 0.04" rgba="0.2 0.2 0.22 1"
+            contype="2"/>
       <site name="imu" pos="0 0 0.05" size="0.02"/>
       <!-- The front camera at the trunk's nose, tilted 15 deg down (like the Husky's: the ground 1-10 m ahead). -->
       <camera name="front" pos="0.42 0 0.08" xyaxes="0 -1 0 0.26 0 0.97" fovy="75"/>
@@ -137,6 +142,17 @@
     <touch name="RF_touch" site="RF_foot"/>
     <touch name="LH_touch" site="LH_foot"/>
     <touch name="RH_touch" site="RH_foot"/>
+    <!-- Foot-centre velocities in the world frame (foot slip) and trunk contact (collision). -->
+    <framelinvel name="LF_foot_vel" objtype="site" objname="LF_foot"/>
+    <framelinvel name="RF_foot_vel" objtype="site" objname="RF_foot"/>
+    <framelinvel name="LH_foot_vel" objtype="site" objname="LH_foot"/>
+    <framelinvel name="RH_foot_vel" objtype="site" objname="RH_foot"/>
+    <!-- The shanks' angular velocities: a rolling foot's centre moves while its contact point stays. -->
+    <frameangvel name="LF_foot_angvel" objtype="site" objname="LF_foot"/>
+    <frameangvel name="RF_foot_angvel" objtype="site" objname="RF_foot"/>
+    <frameangvel name="LH_foot_angvel" objtype="site" objname="LH_foot"/>
+    <frameangvel name="RH_foot_angvel" objtype="site" objname="RH_foot"/>
+    <contact name="trunk_contact" body1="base" num="1" data="found"/>
     <!-- Joint positions, velocities and torques (the /joint_states of a legged episode), actuator order. -->
     <jointpos name="LF_HAA_pos" joint="LF_HAA"/>
     <jointpos name="LF_HFE_pos" joint="LF_HFE"/>

@@ -45,7 +45,27 @@ HUSKY = RobotSchema(
     joints=("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr"),
 )
 
-ROBOTS = {r.name: r for r in (HUSKY,)}
+LEGS = ("LF", "RF", "LH", "RH")
+ANYMAL_JOINTS = tuple(f"{leg}_{j}" for leg in LEGS for j in ("HAA", "HFE", "KFE"))  # the actuator order
+
+ANYMAL = RobotSchema(
+    name="anymal",
+    proprio_channels=(
+        "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "vel_x", "vel_y", "vel_z", "roll", "pitch", "yaw",
+        *(f"q_{j}" for j in ANYMAL_JOINTS), *(f"qd_{j}" for j in ANYMAL_JOINTS), *(f"tau_{j}" for j in ANYMAL_JOINTS),
+        *(f"contact_{leg}" for leg in LEGS),  # 1 while the foot touches the ground
+        # World-frame velocities of the foot spheres' lowest points (leg odometry gives them): foot slip reads them.
+        *(f"foot_v{a}_{leg}" for leg in LEGS for a in "xyz"),
+        "ground_speed",
+    ),  # fmt: skip
+    # rollover: tipped past the tilt limits; fall: the trunk sank towards the ground (a leg gave way);
+    # collision: the trunk touched an obstacle.
+    failures=("rollover", "fall", "collision", "stall", "diverged"),
+    targets=("roughness", "angular_instability", "foot_slip", "slope", "cost_of_transport"),
+    joints=ANYMAL_JOINTS,
+)
+
+ROBOTS = {r.name: r for r in (HUSKY, ANYMAL)}
 
 
 def robot_schema(name: str) -> RobotSchema:

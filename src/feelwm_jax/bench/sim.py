@@ -23,7 +23,7 @@ def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # Linux reports KiB
 
 
-def _c_mujoco_rate(model, qpos0: np.ndarray, num_worlds: int, nstep: int, threads: int = 2) -> float:
+def _c_mujoco_rate(model, qpos0: np.ndarray, num_worlds: int, nstep: int, hold_ctrl, threads: int = 2) -> float:
     import mujoco
     from mujoco import rollout
 
@@ -34,7 +34,7 @@ def _c_mujoco_rate(model, qpos0: np.ndarray, num_worlds: int, nstep: int, thread
         d.qpos[:] = qpos0[i]
         d.qvel[:] = 0
         mujoco.mj_getState(model, d, state[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    ctrl = np.full((num_worlds, nstep, model.nu), 3.0)
+    ctrl = np.broadcast_to(np.asarray(hold_ctrl, np.float64), (num_worlds, nstep, model.nu)).copy()
     with rollout.Rollout(nthread=threads) as r:
         r.rollout(model, datas, state, ctrl[:, :10], nstep=min(nstep, 10))  # warm-up (thread pool)
         t0 = time.perf_counter()
@@ -55,9 +55,10 @@ def _raw_mjx_scan(model, n_phys: int):
     return raw
 
 
-def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl: str, with_c: bool) -> dict:
-    progress(f"[bench sim] {w} worlds: building the env")
-    env = RoughTerrainEnv(EnvConfig(impl=impl), num_worlds=w)
+def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl: str, with_c: bool,
+                  robot: str = "husky") -> dict:
+    progress(f"[bench sim] {w} worlds: building the {robot} env")
+    env = RoughTerrainEnv(EnvConfig(impl=impl, robot=robot), num_worlds=w)
     benv = BatchedEnv(env)
     state = benv.reset_keys(jax.random.key(0))
     n_phys = control_steps * env.cfg.substeps
@@ -65,7 +66,8 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
 
     progress(f"[bench sim] {w} worlds: compiling the env step ({control_steps} control steps = {n_phys} physics "
              "steps) and the raw mjx.step scan")
-    data = state.data.replace(ctrl=jnp.full((w, env.mj_model.nu), 3.0))
+    # The raw scan holds the actuators at fixed targets: the wheels at 3 rad/s, or the legs' standing pose.
+    data = state.data.replace(ctrl=jnp.tile(jnp.asarray(env.body.hold_ctrl, jnp.float32), (w, 1)))
     t0 = time.perf_counter()
     env_fn = benv.rollout.lower(state, actions).compile()
     env_compile = time.perf_counter() - t0
@@ -94,7 +96,8 @@ def _bench_worlds(w: int, control_steps: int, reps: int, render_reps: int, impl:
         row.update(_bench_render(env, env_fn(state, actions)[0].data, w, render_reps))
     if with_c:
         progress(f"[bench sim] {w} worlds: C MuJoCo rollout, 2 threads")
-        row["c_mujoco_steps_per_s"] = round(_c_mujoco_rate(env.mj_model, np.asarray(state.data.qpos), w, n_phys), 1)
+        row["c_mujoco_steps_per_s"] = round(_c_mujoco_rate(env.mj_model, np.asarray(state.data.qpos), w, n_phys,
+                                                           env.body.hold_ctrl), 1)
     row["peak_rss_gb"] = round(_peak_rss_gb(), 2)
     progress(f"[bench sim] {row}")
     return row
@@ -133,10 +136,12 @@ def _bench_render(env, data, w: int, reps: int) -> dict:
 
 
 def bench_sim(worlds=(1, 64, 256, 512), control_steps: int = 10, reps: int = 3, render_reps: int = 7,
-              impl: str = "warp", with_c: bool = True) -> dict:
-    rows = [_bench_worlds(w, control_steps, reps, render_reps, impl, with_c) for w in worlds]
-    return {"benchmark": "sim", "impl": impl, "machine": machine(), "model": "offroad husky (envs/worlds/offroad.json)",
+              impl: str = "warp", with_c: bool = True, robot: str = "husky") -> dict:
+    rows = [_bench_worlds(w, control_steps, reps, render_reps, impl, with_c, robot) for w in worlds]
+    return {"benchmark": "sim", "impl": impl, "robot": robot, "machine": machine(),
+            "model": f"offroad {robot} (envs/worlds/offroad.json, envs/robots/{robot}.xml)",
             "timestep_s": 0.01, "rows": rows,
-            "notes": "steps = physics steps x worlds; env step = control + 10 physics substeps + sensors + monitors; "
+            "notes": "steps = physics steps x worlds; env step = control (husky: wheel speeds; anymal: the trot, "
+                     "every physics step) + 10 physics substeps + sensors + monitors; "
                      "render: frames of the states after the timed steps (the robots placed on the map), best of "
                      "render_reps calls, with and without the scenery (geom group 2 and the skybox)"}

@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from feelwm_jax.schema import FAILURES
+from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import init_policy_batch, make_drive_chunk
 from feelwm_jax.sim.terrain import save_map_png
@@ -74,7 +74,7 @@ def drive(env_cfg: EnvConfig, num_worlds: int, seconds: float, seed: int = 0, vi
                 if not flags.any() and not out["arrived"][t, w]:
                     timeouts += 1
                 arrivals += int(out["arrived"][t, w])
-                for i, name in enumerate(FAILURES):
+                for i, name in enumerate(env.schema.failures):
                     if flags[i]:
                         x, y = out["pose"][t, w, :2]
                         failures.append((name, int(w), int(out["episode"][t, w]), float(out["failure_time"][t, w, i]),
@@ -115,11 +115,11 @@ def write_video(frames: np.ndarray, path, fps: float, scale: int = 4, labels=Non
 
 
 def run_sim_command(route: str, num_worlds: int, seconds: float, out: str, seed: int = 0, video_worlds: int = 4,
-                    episode_seconds: float = 30.0) -> dict:
+                    episode_seconds: float = 30.0, robot: str = "husky") -> dict:
     """``feelwm sim``: drive, then write sim.mp4, map.png and summary.json into ``out``."""
 
     log = lambda msg: print(msg, file=sys.stderr, flush=True)
-    cfg = EnvConfig(start=route, episode_seconds=episode_seconds)
+    cfg = EnvConfig(start=route, episode_seconds=episode_seconds, robot=robot)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     video_worlds = min(video_worlds, num_worlds)
@@ -137,10 +137,12 @@ def run_sim_command(route: str, num_worlds: int, seconds: float, out: str, seed:
     files["map"] = str(save_map_png(env_world.terrain, out_dir / "map.png", routes=list(env_world.routes.values()),
                                     trajectories=trajectories,
                                     failures=[(k, x, y) for k, _, _, _, x, y in res.failures],
-                                    title=f"feelwm sim --route {route}: {num_worlds} worlds x {seconds:.0f} s"))
-    counts = {k: sum(1 for f in res.failures if f[0] == k) for k in FAILURES}
+                                    title=f"feelwm sim --robot {robot} --route {route}: {num_worlds} worlds x "
+                                          f"{seconds:.0f} s"))
+    counts = {k: sum(1 for f in res.failures if f[0] == k) for k in robot_schema(robot).failures}
     summary = {
-        "route": route, "worlds": num_worlds, "sim_seconds": res.sim_seconds, "wall_s": round(res.wall_s, 1),
+        "route": route, "robot": robot, "worlds": num_worlds, "sim_seconds": res.sim_seconds,
+        "wall_s": round(res.wall_s, 1),
         "first_chunk_s": round(res.compile_s, 1), "episodes_ended": res.episodes_done, "timeouts": res.timeouts,
         "arrived": res.arrivals,
         "failures": counts, "failures_per_robot_minute": round(len(res.failures) / (num_worlds * seconds / 60), 3),

@@ -1,9 +1,11 @@
 """The batched rough-terrain environment: reset/step in the brax / mujoco_playground shape.
 
 One env step is one control period (10 Hz by default): the action (a body-frame pose change) is turned
-into wheel speeds, then ``substeps`` physics steps run at 100 Hz, each one appending a proprio sample to
-the State's 0.5 s window and updating the failure monitors. Worlds whose episode ended (failure or time
-limit) are reset at the start of their next step, so a State with ``done`` set is the true terminal state.
+into a twist (v, omega), then ``substeps`` physics steps run at 100 Hz, each one turning the twist into
+actuator targets (the robot's ``sim.bodies`` body: wheel speeds, or the legged trot's joint targets),
+appending a proprio sample to the State's 0.5 s window and updating the failure monitors. Worlds whose
+episode ended (failure or time limit) are reset at the start of their next step, so a State with ``done``
+set is the true terminal state.
 
 Every function here is written for one world; ``BatchedEnv`` vmaps them and jits at the boundary.
 """
@@ -19,20 +21,18 @@ import mujoco
 import numpy as np
 
 from feelwm_jax import geometry as geo
-from feelwm_jax.schema import FAILURES, HUSKY, PROPRIO_CHANNELS, WHEEL_JOINTS
 from feelwm_jax.sim import control as ctl
+from feelwm_jax.sim.bodies import make_body
+from feelwm_jax.sim.locomotion import TrotConfig
 from feelwm_jax.sim.terrain import bilinear
 from feelwm_jax.sim.world import TIMESTEP, World, build_world
-
-# Positions in a proprio sample (schema.PROPRIO_CHANNELS) that the env itself reads.
-_GYRO_Z, _ROLL, _YAW, _GROUND_SPEED = (HUSKY.index(c) for c in ("gyro_z", "roll", "yaw", "ground_speed"))
 
 
 @dataclass(frozen=True)
 class EnvConfig:
     world: str = "offroad"
     terrain_seed: int = 0
-    robot: str = "husky"
+    robot: str = "husky"  # "husky" (wheeled) or "anymal" (legged)
     start: str = "all"  # a route name, or "all": each episode starts on a random route of the world
     start_mode: str = "along"  # "along": anywhere on the first 80 % of the reference line; "route_start"
     start_noise_xy: float = 0.5  # m, lateral noise of the start position ("along" only)
@@ -51,6 +51,10 @@ class EnvConfig:
     naconmax_per_world: int = 24
     njmax: int = 96
     control: ctl.ControlConfig = field(default_factory=ctl.ControlConfig)
+    trot: TrotConfig = field(default_factory=TrotConfig)  # the legged robot's gait
+    legged_v_max: float = 0.8  # m/s: the legged robot's twist limits (what its trot tracks)
+    legged_omega_max: float = 0.8  # rad/s
+    fall_height: float = 0.3  # m: a legged trunk this close to the ground below it has fallen
     camera_size: tuple[int, int] = (64, 64)  # (height, width)
     camera_zfar: float = 30.0  # m: depth beyond this reads as this
     # "gimbal": the front camera's roll and pitch are stabilised (a 2-axis gimbal; yaw and position follow
@@ -85,12 +89,12 @@ class _Substep(NamedTuple):
     data: Any  # mjx Data
     window: jax.Array  # [W, C] proprio window, oldest first
     samples: jax.Array  # valid samples in the window
-    failed: jax.Array  # [len(FAILURES)] bool, sticky within the episode
-    failure_time: jax.Array  # [len(FAILURES)] s, -1 until it happens
+    failed: jax.Array  # [len(failures)] bool (the robot schema's failure kinds), sticky within the episode
+    failure_time: jax.Array  # [len(failures)] s, -1 until it happens
     stall_timer: jax.Array  # s the robot has been commanded but not moving
     time: jax.Array  # s into the episode
     distance: jax.Array  # m driven over the ground this episode
-    yaw_integral: jax.Array  # the yaw-rate controller's integral
+    yaw_integral: jax.Array  # the wheeled yaw-rate controller's integral (the body's control state)
     ground_speed_avg: jax.Array  # 0.25 s moving average of the ground speed (the stall test)
 
 
@@ -141,12 +145,12 @@ class RoughTerrainEnv:
         self._origin, self._res = t.origin, t.resolution
         self._extent = t.extent
         self._ids = self.world.ids
-        # Wheel centres in the chassis frame, from the robot's model file (its wheel bodies' positions).
-        wheel_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, w) for w in WHEEL_JOINTS]
-        offsets = m.body_pos[wheel_bodies, :2]  # FL, FR, RL, RR
-        self._wheel_offsets = jnp.asarray(offsets, jnp.float32)
-        self._wheelbase = float(offsets[0, 0] - offsets[2, 0])
-        self._track = float(offsets[0, 1] - offsets[1, 1])
+        if self.world.robot != cfg.robot:
+            raise ValueError(f"the world was built for robot {self.world.robot!r}, the config names {cfg.robot!r}")
+        self.body = make_body(self)
+        self.schema = self.body.schema
+        self._roll, self._yaw = self.schema.index("roll"), self.schema.index("yaw")
+        self._ground_speed = self.schema.index("ground_speed")
         self._render_ctx: dict[int, Any] = {}
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
@@ -167,19 +171,9 @@ class RoughTerrainEnv:
         return bilinear(self._heights, self._origin, self._res, x, y, xp=jnp)
 
     def resting_qpos(self, x, y, yaw):
-        """qpos placing the robot on the terrain at (x, y, yaw): tilted to the wheels' contact heights and
-        dropped from 1 cm so that it settles within a few physics steps."""
-        c, s = jnp.cos(yaw), jnp.sin(yaw)
-        wx = x + c * self._wheel_offsets[:, 0] - s * self._wheel_offsets[:, 1]
-        wy = y + s * self._wheel_offsets[:, 0] + c * self._wheel_offsets[:, 1]
-        hw = self.ground_height(wx, wy)
-        front, rear = 0.5 * (hw[0] + hw[1]), 0.5 * (hw[2] + hw[3])
-        left, right = 0.5 * (hw[0] + hw[2]), 0.5 * (hw[1] + hw[3])
-        pitch = jnp.arctan2(rear - front, self._wheelbase)
-        roll = jnp.arctan2(left - right, self._track)
-        z = jnp.max(hw) + self.cfg.control.wheel_radius + 0.01
-        quat = geo.quat_from_rpy(jnp.stack([roll, pitch, yaw]), jnp)
-        return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.mj_model.nq - 7)])
+        """qpos placing the robot on the terrain at (x, y, yaw): tilted to its wheels' (feet's) ground
+        heights and dropped from 1 cm so that it settles within a few physics steps."""
+        return self.body.resting_qpos(x, y, yaw)
 
     def _start_pose(self, key, route):
         k1, k2, k3 = jax.random.split(key, 3)
@@ -195,18 +189,9 @@ class RoughTerrainEnv:
         return xy, heading
 
     def read_sample(self, data):
-        """One 100 Hz proprio sample [C] from the sensors (body frame; IMU specific force includes gravity)."""
-        sd, ids = data.sensordata, self._ids
-        quat = sd[ids["base_quat"]:ids["base_quat"] + 4]
-        rpy = geo.rpy_from_quat(quat, jnp)
-        wheels = jnp.stack([sd[ids[f"wheel_{w}_vel"]] for w in ("fl", "fr", "rl", "rr")])
-        torques = jnp.stack([sd[ids[f"wheel_{w}_trq"]] for w in ("fl", "fr", "rl", "rr")])
-        # Ground speed: the horizontal part of the IMU's velocity in the world frame, so that it can be
-        # recomputed exactly from a log's orientation and body velocity (nav_msgs/Odometry).
-        vel = sd[ids["imu_vel"]:ids["imu_vel"] + 3]
-        ground = jnp.linalg.norm(geo.rotate_body_to_world(quat, vel, jnp)[:2])[None]
-        return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3],
-                                sd[ids["imu_vel"]:ids["imu_vel"] + 3], rpy, wheels, torques, ground])
+        """One 100 Hz proprio sample [C] (``self.schema.proprio_channels``) from the sensors (body frame; the
+        IMU's specific force includes gravity)."""
+        return self.body.read_sample(data)
 
     def pose(self, data):
         """(x, y, z, roll, pitch, yaw) of the base."""
@@ -233,7 +218,7 @@ class RoughTerrainEnv:
         zero = jnp.zeros((), jnp.float32)
         s0, _, _ = geo.project_on_polyline(self.ref_points[route], xy, self.ref_counts[route], jnp)
         obs = {
-            "proprio": jnp.zeros((self.cfg.proprio_window, len(PROPRIO_CHANNELS)), jnp.float32),
+            "proprio": jnp.zeros((self.cfg.proprio_window, len(self.schema.proprio_channels)), jnp.float32),
             "pose": jnp.concatenate([qpos[:3], jnp.stack([zero, zero, heading])]).astype(jnp.float32),
             "samples": jnp.zeros((), jnp.int32),
         }
@@ -242,11 +227,11 @@ class RoughTerrainEnv:
             "time": zero,
             "route": route.astype(jnp.int32),
             "route_s": s0.astype(jnp.float32),
-            "failed": jnp.zeros(len(FAILURES), bool),
-            "failure_time": jnp.full(len(FAILURES), -1.0, jnp.float32),
+            "failed": jnp.zeros(len(self.schema.failures), bool),
+            "failure_time": jnp.full(len(self.schema.failures), -1.0, jnp.float32),
             "stall_timer": zero,
             "command": jnp.zeros(2, jnp.float32),  # (v, omega) of the last action
-            "yaw_integral": zero,  # the yaw-rate controller's integral state
+            "yaw_integral": zero,  # the body's control state (the wheeled yaw-rate controller's integral)
             "ground_speed_avg": zero,  # moving average used by the stall monitor
             "arrived": jnp.zeros((), bool),  # within goal_radius of the final goal (ends the episode)
             "substep_xyz": jnp.tile(qpos[:3], (self.cfg.substeps, 1)),  # base position at each physics step
@@ -256,7 +241,7 @@ class RoughTerrainEnv:
             "distance": zero,  # m driven this episode
             "bad_actions": jnp.zeros((), jnp.int32),  # non-finite or out-of-range actions (cumulative)
             "episodes_done": jnp.zeros((), jnp.int32),
-            **{f"{f}_count": jnp.zeros((), jnp.int32) for f in FAILURES},
+            **{f"{f}_count": jnp.zeros((), jnp.int32) for f in self.schema.failures},
             "timeout_count": jnp.zeros((), jnp.int32),
             "arrived_count": jnp.zeros((), jnp.int32),
             "left_map_count": jnp.zeros((), jnp.int32),
@@ -311,14 +296,13 @@ class RoughTerrainEnv:
 
         cfg = self.cfg
         action, bad = ctl.sanitize_action(jnp.asarray(action, jnp.float32), cfg.control)
-        v_cmd, omega_cmd = ctl.pose_change_to_twist(action, cfg.control)
+        v_cmd, omega_cmd = ctl.pose_change_to_twist(action, self.body.control_cfg)
         info = dict(state.info)
 
         def substep(c: _Substep, _):
             data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = c
-            yaw_rate = window[-1, _GYRO_Z]  # body z rate from the gyro (the last sample)
-            wheels, yaw_int = ctl.twist_to_wheels(v_cmd, omega_cmd, yaw_rate, yaw_int, TIMESTEP, cfg.control)
-            data = data.replace(ctrl=wheels)
+            ctrl, yaw_int = self.body.control(data, window, t, v_cmd, omega_cmd, yaw_int, TIMESTEP)
+            data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
             prev_qpos, prev_qvel = data.qpos, data.qvel
             data = mjx.step(self.mjx_model, data)
             t = t + TIMESTEP
@@ -330,19 +314,21 @@ class RoughTerrainEnv:
                                 qacc_warmstart=jnp.where(diverged, 0.0, data.qacc_warmstart))
             sample = jnp.where(diverged, 0.0, self.read_sample(data))
             window = jnp.concatenate([window[1:], sample[None].astype(window.dtype)])
-            rpy = sample[_ROLL:_YAW + 1]
+            rpy = sample[self._roll:self._yaw + 1]
             q = data.qpos[3:7]
             rollover = (jnp.max(jnp.abs(rpy[:2])) > jnp.deg2rad(cfg.rollover_deg)) | (
                 geo.up_z_from_quat(q) < cfg.rollover_up_z)
             collision = data.sensordata[self._ids["chassis_contact"]] > 0
-            ground = sample[_GROUND_SPEED]
+            ground = sample[self._ground_speed]
             # Wheels spinning against an obstacle shake the body, so the stall test uses a 0.25 s moving
             # average of the ground speed rather than the instantaneous one.
             ground_avg = ground_avg + (ground - ground_avg) * (TIMESTEP / 0.25)
             stuck = (jnp.abs(v_cmd) > cfg.stall_cmd_speed) & (ground_avg < cfg.stall_ground_speed)
             stall_timer = jnp.where(stuck, stall_timer + TIMESTEP, 0.0)
             stall = stall_timer >= cfg.stall_seconds
-            now = jnp.stack([rollover, collision, stall, diverged])
+            flags = {"rollover": rollover, "collision": collision, "stall": stall, "diverged": diverged,
+                     **self.body.extra_failures(data)}
+            now = jnp.stack([flags[f] for f in self.schema.failures])
             ftime = jnp.where(now & ~failed, t, ftime)
             failed = failed | now
             dist = dist + ground * TIMESTEP
@@ -375,7 +361,7 @@ class RoughTerrainEnv:
         m["distance"] = dist
         m["bad_actions"] = m["bad_actions"] + bad
         m["episodes_done"] = m["episodes_done"] + done.astype(jnp.int32)
-        for i, f in enumerate(FAILURES):
+        for i, f in enumerate(self.schema.failures):
             m[f"{f}_count"] = m[f"{f}_count"] + failed[i].astype(jnp.int32)
         m["timeout_count"] = m["timeout_count"] + (timeout & ~jnp.any(failed) & ~arrived & ~left_map).astype(
             jnp.int32)

@@ -71,7 +71,7 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     sigma = jnp.where(mode == 2, cfg.wander_noise, cfg.heading_noise)
     heading = pstate["heading"] * (1 - a) + sigma * jnp.sqrt(2 * a) * jax.random.normal(k_h)
     speed = pstate["speed"] + (speed_target - pstate["speed"]) * a * 2 + 0.1 * jnp.sqrt(a) * jax.random.normal(k_s)
-    speed = jnp.clip(speed, jnp.where(plan, cfg.plan_speed_range[0], 0.1), env.cfg.control.v_max)
+    speed = jnp.clip(speed, jnp.where(plan, cfg.plan_speed_range[0], 0.1), env.body.control_cfg.v_max)
     yaw_rate = pstate["yaw_rate"] + (yaw_rate_target - pstate["yaw_rate"]) * a * 2 \
         + 0.2 * jnp.sqrt(a) * jax.random.normal(k_w)
     yaw_rate = jnp.clip(yaw_rate, -cfg.plan_yaw_rate, cfg.plan_yaw_rate)
@@ -90,7 +90,7 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     rel = target_xy - xy
     c, s = jnp.cos(heading), jnp.sin(heading)
     target_xy = xy + jnp.stack([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]])
-    v, omega = ctl.pursue_point(xy, yaw, target_xy, speed, env.cfg.control)
+    v, omega = ctl.pursue_point(xy, yaw, target_xy, speed, env.body.control_cfg)
     v, omega = jnp.where(plan, speed, v), jnp.where(plan, yaw_rate, omega)  # plan: open loop
     action = ctl.twist_to_pose_change(v, omega, jnp.asarray(dt))
     new = {"key": key, "mode": mode, "timer": timer, "speed": speed, "heading": heading,
@@ -145,7 +145,7 @@ def pursue_polyline(env: RoughTerrainEnv, points, n, state: State, speed: float,
     pose = state.obs["pose"]
     s, _, _ = geo.project_on_polyline(points, pose[:2], n, jnp)
     target, _ = geo.point_at_arclength(points, s + lookahead, n, jnp)
-    v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(speed), env.cfg.control)
+    v, omega = ctl.pursue_point(pose[:2], pose[5], target, jnp.asarray(speed), env.body.control_cfg)
     return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
 

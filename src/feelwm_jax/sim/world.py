@@ -18,7 +18,7 @@ from feelwm_jax.sim import routes as routes_mod
 from feelwm_jax.sim import scenery as scenery_mod
 from feelwm_jax.sim import terrain as terrain_mod
 
-ROBOTS = ("husky",)
+ROBOTS = ("husky", "anymal")
 TIMESTEP = 0.01  # s: one physics step per 100 Hz sensor sample
 
 
@@ -145,16 +145,25 @@ def compile_world(terrain: terrain_mod.Terrain, routes: dict, robot: str = "husk
     if terrain.sky is not None:
         sky_adr = int(model.tex_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "sky")])
         model.tex_data[sky_adr:sky_adr + terrain.sky.size] = terrain.sky.ravel()
-    ids = {
-        "base_body": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base"),
-        "chassis_geom": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "chassis"),
-        "camera": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "front"),
-    }
-    for name in ("imu_acc", "imu_gyro", "imu_vel", "base_quat", "base_pos", "chassis_contact"):
+    ids = {"base_body": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base"),
+           "camera": mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "front")}
+    for name in ("imu_acc", "imu_gyro", "imu_vel", "base_quat", "base_pos"):
         ids[name] = _sensor_adr(model, name)
-    for w in ("fl", "fr", "rl", "rr"):
-        ids[f"wheel_{w}_vel"] = _sensor_adr(model, f"wheel_{w}_vel")
-        ids[f"wheel_{w}_trq"] = _sensor_adr(model, f"wheel_{w}_trq")
+    if robot == "husky":
+        ids["chassis_geom"] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "chassis")
+        ids["chassis_contact"] = _sensor_adr(model, "chassis_contact")
+        for w in ("fl", "fr", "rl", "rr"):
+            ids[f"wheel_{w}_vel"] = _sensor_adr(model, f"wheel_{w}_vel")
+            ids[f"wheel_{w}_trq"] = _sensor_adr(model, f"wheel_{w}_trq")
+    else:  # anymal: each joint sensor block (pos, vel, trq) is written in actuator order from LF_HAA
+        ids["chassis_geom"] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "trunk")
+        ids["chassis_contact"] = _sensor_adr(model, "trunk_contact")
+        for kind in ("pos", "vel", "trq"):
+            ids[f"joint_{kind}"] = _sensor_adr(model, f"LF_HAA_{kind}")
+        for leg in ("LF", "RF", "LH", "RH"):
+            ids[f"{leg}_touch"] = _sensor_adr(model, f"{leg}_touch")
+            ids[f"{leg}_foot_vel"] = _sensor_adr(model, f"{leg}_foot_vel")
+            ids[f"{leg}_foot_angvel"] = _sensor_adr(model, f"{leg}_foot_angvel")
     out = World(model, terrain, dict(routes), robot, seed, ids)
     object.__setattr__(out, "_xml", xml)
     return out
