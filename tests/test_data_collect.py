@@ -70,6 +70,8 @@ def test_collect_writes_finished_episodes_with_progress_and_summary(collected):
         assert rec.end_reason in (*FAILURES, "timeout", "arrived", "left_map")
         # An episode ends where done is set: at the time limit, or earlier through a failure / the goal.
         assert a * 0.1 <= 1.1 + 1e-6 and (rec.end_reason != "timeout" or a * 0.1 >= 1.0 - 1e-6)
+        if not rec.failures and a * 0.1 >= 1.0 - 1e-6 and rec.end_reason != "arrived":
+            assert rec.end_reason == "timeout"  # the float32 clock may read 0.99999 s: still the time limit
         assert rec.rgb.std() > 5 and 0 <= rec.depth.min() and rec.depth.max() <= 30.0 + 1e-3
 
 

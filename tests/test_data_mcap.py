@@ -113,6 +113,47 @@ def test_round_trip_is_exact(good):
     assert read_metadata(path) == back.meta
 
 
+def legged_record(seed: int = 1) -> EpisodeRecord:
+    """A synthetic legged (anymal) episode: 65 channels, the joints' positions, velocities, efforts, 0/1
+    foot contacts and foot velocities."""
+    from feelwm_jax.schema import ANYMAL
+
+    base = synthetic_record(seed, failures=(("fall", 2.5),), end_reason="fall")
+    rng = np.random.default_rng(seed)
+    c = len(ANYMAL.proprio_channels)
+    samples = rng.normal(size=(S, c)).astype(np.float32)
+    samples[:, :12] = base.samples[:, :12]  # the IMU, velocity and attitude as the wheeled record's
+    c0 = ANYMAL.index("contact_LF")
+    samples[:, c0:c0 + 4] = rng.integers(0, 2, (S, 4))
+    rpy = samples[:, 9:12].astype(np.float64)
+    world_vel = np.einsum("sij,sj->si", rotation_zyx(*rpy.T), samples[:, 6:9].astype(np.float64))
+    samples[:, -1] = np.hypot(world_vel[:, 0], world_vel[:, 1])
+    return EpisodeRecord(**{**base.__dict__, "samples": samples, "meta": {**base.meta, "robot": "anymal"}})
+
+
+def test_legged_round_trip_is_exact(tmp_path):
+    from feelwm_jax.schema import ANYMAL
+
+    rec = legged_record()
+    path = write_episode(tmp_path / "episode_00000.mcap", rec)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        types = {c.topic: reader.get_summary().schemas[c.schema_id].name
+                 for c in reader.get_summary().channels.values()}
+        joints = next(m for _, ch, _, m in reader.iter_decoded_messages() if ch.topic == "/joint_states")
+    assert types == mcap_io.episode_topics("anymal") and "/foot_velocities" in types
+    assert list(joints.name) == list(ANYMAL.joints) and len(joints.position) == 12
+    back = read_episode(path)
+    direct = [i for i in range(len(ANYMAL.proprio_channels)) if i not in (9, 10, 11, 64)]
+    np.testing.assert_array_equal(back.samples[:, direct], rec.samples[:, direct])
+    np.testing.assert_allclose(back.samples[:, 64], rec.samples[:, 64], atol=1e-5, rtol=1e-5)
+    assert back.failures == [("fall", 2.5)] and back.meta["robot"] == "anymal"
+    # A legged file whose metadata says husky is refused at its joints.
+    wrong = EpisodeRecord(**{**rec.__dict__, "meta": {**rec.meta, "robot": "husky"}})
+    with pytest.raises(EpisodeError, match="channels|samples"):
+        write_episode(tmp_path / "episode_00001.mcap", wrong)
+
+
 def test_msgdefs_are_the_standard_layouts():
     text = mcap_io.msgdef_text("nav_msgs/msg/Odometry")
     assert text.startswith("std_msgs/Header header\nstring child_frame_id\n")

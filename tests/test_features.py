@@ -235,6 +235,40 @@ def test_cost_of_transport_on_known_inputs():
     assert targets[0] == pytest.approx(8.0 / (10.0 * 9.81 * 0.01), rel=1e-6)
 
 
+def test_legged_targets_read_the_legged_channels():
+    """A hand-made 65-channel legged trajectory: a 2 Hz acc_z sinusoid, 0.5 m/s, two feet in contact sliding
+    at 0.2 m/s (the others in the air and fast), every joint at 10 N m x 2 rad/s."""
+    from feelwm_jax.schema import ANYMAL
+
+    lc = {name: i for i, name in enumerate(ANYMAL.proprio_channels)}
+    num = 300
+    x = np.zeros((num, len(lc)))
+    x[:, lc["acc_z"]] = 9.81 + 2.0 * np.sin(2 * np.pi * 2.0 * t_of(num))
+    x[:, lc["ground_speed"]] = 0.5
+    for leg in ("LF", "RH"):
+        x[:, lc[f"contact_{leg}"]] = 1.0
+        x[:, lc[f"foot_vx_{leg}"]], x[:, lc[f"foot_vy_{leg}"]] = 0.12, 0.16  # 0.2 m/s
+    for leg in ("RF", "LH"):
+        x[:, lc[f"foot_vx_{leg}"]] = 3.0  # swinging: not slip
+    for j in ANYMAL.joints:
+        x[:, lc[f"tau_{j}"]], x[:, lc[f"qd_{j}"]] = 10.0, -2.0
+    targets, valid = features.physical_targets(ANYMAL, x, np.array([100, 150, 10]), window=50)
+    assert targets.shape == (3, 5) and list(valid) == [True, True, False]
+    names = ANYMAL.targets
+    np.testing.assert_allclose(targets[:2, names.index("roughness")], 2.0 / math.sqrt(2), rtol=1e-3)
+    np.testing.assert_allclose(targets[:2, names.index("foot_slip")], 0.2, rtol=1e-5)
+    np.testing.assert_allclose(targets[:2, names.index("cost_of_transport")], 12 * 20.0 / (44.96 * 9.81 * 0.5),
+                               rtol=1e-5)
+    np.testing.assert_allclose(targets[:2, names.index("slope")], 0.0, atol=1e-9)
+    assert np.all(targets[2] == 0)
+    # A log without foot velocities cannot supervise foot slip; without joint torques, not the CoT.
+    assert features.available_targets(["foot_vx_LF"], "anymal") == (
+        "roughness", "angular_instability", "slope", "cost_of_transport")
+    assert "cost_of_transport" not in features.available_targets(["tau_LF_HAA"], "anymal")
+    with pytest.raises(ValueError, match="65"):
+        features.legged_targets(np.zeros((100, 21)), np.array([50]))
+
+
 # ----------------------------------------------------------------------------------------------------
 # Standardisation
 

@@ -158,8 +158,9 @@ class TrainConfig:
     lambda_prop: float = 0.5  # lambda_p (paper)
     lambda_fail: float = 1.0  # lambda_c (paper)
     cosine_weight: float = 0.1  # cosine-distance weight in the visual loss (paper)
-    # Per-channel weights of the proprio regression (ours: equal).
-    prop_channel_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    # Per-channel weights of the proprio regression (ours: equal; () = 1 for each of the model's targets, which
+    # the dataset sets: 4 wheeled, 5 legged).
+    prop_channel_weights: tuple[float, ...] = ()
     physical_horizon_s: float = 1.0  # H_p: physical losses only on steps within 1 s (paper)
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per

@@ -85,13 +85,13 @@ def total_loss(
     terms = {"vis": l_vis}
     loss = l_vis
     if model_cfg.physical_heads:
-        if len(train_cfg.prop_channel_weights) != model_cfg.num_targets:
+        weights = train_cfg.prop_channel_weights or (1.0,) * model_cfg.num_targets
+        if len(weights) != model_cfg.num_targets:
             raise ValueError(
-                f"prop_channel_weights has {len(train_cfg.prop_channel_weights)} entries, "
-                f"the model predicts {model_cfg.num_targets} channels"
+                f"prop_channel_weights has {len(weights)} entries, the model predicts {model_cfg.num_targets} channels"
             )
         pmask = physical_mask(batch, model_cfg, train_cfg.physical_horizon_s)
-        l_prop = proprio_loss(outputs.proprio, batch.targets, pmask, jnp.array(train_cfg.prop_channel_weights))
+        l_prop = proprio_loss(outputs.proprio, batch.targets, pmask, jnp.array(weights, jnp.float32))
         l_fail = failure_loss(outputs.risk_logit, batch.labels, pmask, pos_weight)
         loss = loss + train_cfg.lambda_prop * l_prop + train_cfg.lambda_fail * l_fail
         terms.update(prop=l_prop, fail=l_fail)

@@ -161,7 +161,7 @@ def cmd_collect(args) -> int:
 
 def _register_collect(add) -> None:
     c = add(('collect',))
-    c.add_argument("--robot", default="husky")
+    c.add_argument("--robot", default="husky", help="husky (wheeled) or anymal (legged)")
     c.add_argument("--route", "--world", dest="route", default="all",
                    help="route to start on (park, forest, hill) or all (--world: its old name)")
     c.add_argument("--episodes", type=int, required=True, help="stop when the folder holds this many episodes")

@@ -28,9 +28,11 @@ import numpy as np
 
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
-from feelwm_jax.schema import FAILURES
+from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch, make_drive_chunk
+
+RECORDABLE_ROBOTS = ("husky", "anymal")  # robots whose episodes mcap_io writes and reads
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
@@ -121,13 +123,14 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
         raise RuntimeError(f"episode split is inconsistent: {a} steps but episode time {t_end:.3f} s")
     failed, ftime = steps["failed"][-1], steps["failure_time"][-1]
     # The env accumulates time in float32; a failure happens at a physics step, so snap it to that sample.
-    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(FAILURES)
+    kinds = robot_schema(meta.get("robot", "husky")).failures
+    failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(kinds)
                 if failed[i]]
     if failures:
         end_reason = min(failures, key=lambda kt: kt[1])[0]
     elif steps["arrived"][-1]:
         end_reason = "arrived"
-    elif t_end >= episode_seconds - 1e-6:
+    elif t_end >= episode_seconds - 0.5 * sample_dt:  # the env's own test: its float32 clock drifts
         end_reason = "timeout"
     else:
         end_reason = "left_map"
@@ -181,7 +184,8 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[di
 
 def summarize(metas: dict[int, dict]) -> dict:
     """Episodes, end reasons, failure counts and the positive-sample rate over episodes' metadata."""
-    fails = dict.fromkeys(FAILURES, 0)
+    robots = {m.get("robot", "husky") for m in metas.values()} or {"husky"}
+    fails = {k: 0 for r in sorted(robots) for k in robot_schema(r).failures}
     reasons: dict[str, int] = {}
     samples = positives = 0
     seconds = 0.0
@@ -213,6 +217,8 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
     """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
     a random route of the map: "all"); returns the summary dict."""
 
+    if robot not in RECORDABLE_ROBOTS:
+        raise CollectError(f"unknown robot {robot!r}; recordable: {', '.join(RECORDABLE_ROBOTS)}")
     if log is None:
         log = _progress_printer()
     out = Path(out)

@@ -23,9 +23,9 @@ import numpy as np
 
 from feelwm_jax import encoders
 from feelwm_jax.data import features
-from feelwm_jax.data.mcap_io import EpisodeError, read_episode
+from feelwm_jax.data.mcap_io import EpisodeError, read_episode, record_schema
 from feelwm_jax.encoders import EncoderSpec, patch, prepare
-from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.schema import robot_schema
 
 SCHEMA_VERSION = 1
 ARRAYS = ("tokens", "proprio", "window_valid", "targets", "targets_valid", "labels", "poses", "frame_times")
@@ -84,29 +84,35 @@ def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min
     if nf < min_frames:
         raise EpisodeError(path, "/camera/image/compressed", None, f"episode has {nf} frames, fewer than the "
                            f"{min_frames} that one training sample needs (context + 1 future frame at the smallest dt)")
-    if rec.samples.shape[1] != len(PROPRIO_CHANNELS):
+    robot = record_schema(rec.meta)
+    channels = robot.proprio_channels
+    if rec.samples.shape[1] != len(channels):
         raise EpisodeError(path, "/imu", None, f"samples have {rec.samples.shape[1]} channels, expected "
-                           f"{len(PROPRIO_CHANNELS)}")
+                           f"{len(channels)} ({robot.name})")
     proprio, wvalid, last = causal_windows(rec.sample_times, rec.samples, rec.frame_times, window)
-    targets, tvalid = features.window_targets(rec.samples, last, window=window)
+    targets, tvalid = features.physical_targets(robot, rec.samples, last, window=window)
     fail_times = [t for _, t in rec.failures]
     labels = features.failure_labels(rec.frame_times, fail_times, interval=label_interval)
     if hazard is not None:
         # Real logs have no failure events: frames whose raw target channel exceeds the threshold stand in
         # for them, with the same look-ahead interval.
         name, threshold = hazard
-        signal = np.where(tvalid, targets[:, features.TARGET_NAMES.index(name)], np.nan)
+        if name not in robot.targets:
+            raise EpisodeError(path, None, None, f"hazard target {name!r} is not one of {robot.name}'s "
+                                                 f"{', '.join(robot.targets)}")
+        signal = np.where(tvalid, targets[:, robot.targets.index(name)], np.nan)
         hazard_times = rec.frame_times[features.hazard_labels(signal, threshold)]
         labels = labels | features.failure_labels(rec.frame_times, hazard_times, interval=label_interval)
-    yaw = rec.samples[last, PROPRIO_CHANNELS.index("yaw")]
+    yaw = rec.samples[last, robot.index("yaw")]
     poses = np.concatenate([rec.positions[last, :2], yaw[:, None]], axis=1).astype(np.float32)
     frames = encoders.prepare(encoder.spec, rec.rgb, rec.depth)
     tokens = encode_frames(encoder, frames, encode_batch)
     missing = [c for c in rec.meta.get("missing_channels", "").split(",") if c]
-    if set(missing) - set(PROPRIO_CHANNELS):
+    if set(missing) - set(channels):
         raise EpisodeError(path, None, None, f"metadata declares unknown missing channels "
-                           f"{sorted(set(missing) - set(PROPRIO_CHANNELS))}")
-    info = {"file": path.name, "sha256": _sha256(path), "frames": nf, "samples": int(len(rec.sample_times)),
+                           f"{sorted(set(missing) - set(channels))}")
+    info = {"file": path.name, "robot": robot.name, "sha256": _sha256(path), "frames": nf,
+            "samples": int(len(rec.sample_times)),
             "missing_channels": missing,
             "failures": [{"kind": k, "time": float(t)} for k, t in rec.failures], "end_reason": rec.end_reason,
             "route": rec.meta.get("route"), "positives": int(labels.sum())}
@@ -177,8 +183,9 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
         raise DatasetError(f"no *.mcap episodes in {episodes_dir}")
     if out.exists():
         raise DatasetError(f"{out} already exists; choose another --out or remove it")
-    if hazard is not None and hazard[0] not in features.TARGET_NAMES:
-        raise DatasetError(f"hazard target {hazard[0]!r} is not one of {', '.join(features.TARGET_NAMES)}")
+    known_targets = sorted({t for r in ("husky", "anymal") for t in robot_schema(r).targets})
+    if hazard is not None and hazard[0] not in known_targets:
+        raise DatasetError(f"hazard target {hazard[0]!r} is not one of {', '.join(known_targets)}")
 
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
@@ -217,14 +224,20 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
 
         # Channels any episode lacks (declared by the importer) are dropped from every episode, and so are
         # the targets that read them: the model config follows the manifest (``feelwm train``).
-        missing = sorted({c for e in kept for c in e.info["missing_channels"]}, key=PROPRIO_CHANNELS.index)
-        present = [i for i, c in enumerate(PROPRIO_CHANNELS) if c not in missing]
-        target_names = features.available_targets(missing)
+        robots = sorted({e.info["robot"] for e in kept})
+        if len(robots) > 1:
+            raise DatasetError(f"the episodes in {episodes_dir} come from several robots ({', '.join(robots)}): "
+                               "one dataset holds one robot's channels")
+        robot = robot_schema(robots[0])
+        channels = robot.proprio_channels
+        missing = sorted({c for e in kept for c in e.info["missing_channels"]}, key=channels.index)
+        present = [i for i, c in enumerate(channels) if c not in missing]
+        target_names = features.available_targets(missing, robot.name)
         if not target_names:
             raise DatasetError(f"the episodes lack {missing}: no physical target can be computed")
         if hazard is not None and hazard[0] not in target_names:
             raise DatasetError(f"hazard target {hazard[0]!r} reads channels the episodes lack ({missing})")
-        t_idx = [features.TARGET_NAMES.index(n) for n in target_names]
+        t_idx = [robot.targets.index(n) for n in target_names]
         for e in kept:
             e.proprio, e.targets = e.proprio[..., present], e.targets[:, t_idx]
         train = [e for e in kept if e.split == "train"]
@@ -263,7 +276,8 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "encoder": {**encoder.spec.to_dict(), "name": encoder_name,
                         "weights": "encoder.npz" if fitted_here else encoder.spec.weights,
                         "fitted_on_this_dataset": fitted_here},
-            "proprio_channels": [PROPRIO_CHANNELS[i] for i in present],
+            "robot": robot.name,
+            "proprio_channels": [channels[i] for i in present],
             "missing_channels": missing,
             "proprio_window": window,
             "proprio_stats": {"mean": prop_mean.tolist(), "std": prop_std.tolist()},

@@ -26,6 +26,10 @@ A window is valid only when it lies inside the series and every value it reads i
 hold 0, never NaN. Non-finite values in channels a target does not read (yaw, wheel torques, ...) do not
 invalidate it, so a log lacking such a channel loses no windows.
 
+The legged robot (``schema.ANYMAL``) has no wheels: its five targets are roughness, angular instability
+and slope as above, ``foot_slip`` (``foot_slip``: the mean horizontal speed of the feet in contact) and
+``cost_of_transport`` (``cost_of_transport``); ``physical_targets`` computes a robot's set.
+
 Failure labels: ``failure_labels`` (simulation: unsafe within ``interval`` seconds before a failure) and
 ``hazard_labels`` (real logs: a recorded hazard signal above a threshold).
 """
@@ -38,7 +42,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from feelwm_jax.schema import PROPRIO_CHANNELS, TARGET_NAMES
+from feelwm_jax.schema import ANYMAL, LEGS, PROPRIO_CHANNELS, TARGET_NAMES, RobotSchema, robot_schema
 
 _CH = {name: i for i, name in enumerate(PROPRIO_CHANNELS)}
 _WHEELS = [_CH[f"wheel_vel_{w}"] for w in ("fl", "fr", "rl", "rr")]
@@ -52,12 +56,28 @@ TARGET_INPUTS = {
 }
 
 
-def available_targets(missing_channels: Sequence[str]) -> tuple[str, ...]:
-    """The targets (``TARGET_NAMES`` order) whose every input channel is present."""
-    unknown = set(missing_channels) - set(PROPRIO_CHANNELS)
+_LEGGED_INPUTS = {
+    "roughness": ("acc_z",),
+    "angular_instability": ("gyro_x", "gyro_y"),
+    "foot_slip": tuple(f"contact_{leg}" for leg in LEGS) + tuple(f"foot_v{a}_{leg}" for leg in LEGS for a in "xy"),
+    "slope": ("ground_speed", "pitch"),
+    "cost_of_transport": tuple(c for c in ANYMAL.proprio_channels if c.startswith(("tau_", "qd_"))) + ("ground_speed",),
+}
+
+
+def target_inputs(robot: str = "husky") -> dict[str, tuple[str, ...]]:
+    """The proprio channels each of a robot's targets reads."""
+    return _LEGGED_INPUTS if robot_schema(robot).name == "anymal" else TARGET_INPUTS
+
+
+def available_targets(missing_channels: Sequence[str], robot: str = "husky") -> tuple[str, ...]:
+    """The targets (the robot's ``targets`` order) whose every input channel is present."""
+    schema = robot_schema(robot)
+    unknown = set(missing_channels) - set(schema.proprio_channels)
     if unknown:
         raise ValueError(f"unknown proprio channels {sorted(unknown)}")
-    return tuple(n for n in TARGET_NAMES if not set(TARGET_INPUTS[n]) & set(missing_channels))
+    inputs = target_inputs(robot)
+    return tuple(n for n in schema.targets if not set(inputs[n]) & set(missing_channels))
 
 # Centres processed per chunk: bounds the gathered [chunk, C, W] copy (~10 MB for C = 6, W = 50).
 _CHUNK = 4096
@@ -250,6 +270,50 @@ def cost_of_transport(
 
     out, valid = _window_reduce(series, finite, centers, window, reduce, 1)
     return out[:, 0], valid
+
+
+def legged_targets(samples, centers, window: int = 50, mass: float = 44.96) -> tuple[np.ndarray, np.ndarray]:
+    """The legged robot's five targets (``ANYMAL.targets``) over windows centred on ``centers``.
+
+    Args:
+      samples: [S, 65] proprio samples in ``ANYMAL.proprio_channels`` order.
+      mass: kg, the robot's mass (the cost of transport's weight; ``sim.locomotion.TRUNK_MASS_TOTAL``).
+
+    Returns:
+      targets float32 [K, 5] (roughness, angular_instability, foot_slip, slope, cost_of_transport), 0 where
+      not valid; valid bool [K]: every one of the five is (a window without a foot in contact is not).
+    """
+    x = np.asarray(samples)
+    c = len(ANYMAL.proprio_channels)
+    if x.ndim != 2 or x.shape[1] != c:
+        raise ValueError(f"samples must have shape [S, {c}] (ANYMAL.proprio_channels), got {x.shape}")
+    ch = ANYMAL.index
+    x = x.astype(np.float64)
+    a_z, v_g, theta = x[:, ch("acc_z")], x[:, ch("ground_speed")], -x[:, ch("pitch")]
+    with np.errstate(invalid="ignore", over="ignore"):
+        series = np.stack([a_z, x[:, ch("gyro_x")], x[:, ch("gyro_y")], v_g * np.sin(theta)], axis=1)
+        finite = np.isfinite(series).all(axis=1)
+
+    def reduce(w):  # [k, 4, W] -> [k, 3]: roughness, angular instability, slope
+        return np.stack([w[:, 0].std(axis=-1), np.sqrt(w[:, 1].var(axis=-1) + w[:, 2].var(axis=-1)),
+                         w[:, 3].mean(axis=-1)], axis=1)
+
+    base, ok = _window_reduce(series, finite, centers, window, reduce, 3)
+    v0, c0 = ch(f"foot_vx_{LEGS[0]}"), ch(f"contact_{LEGS[0]}")
+    slip, ok_slip = foot_slip(x[:, v0:v0 + 12].reshape(-1, 4, 3), x[:, c0:c0 + 4] > 0.5, centers, window)
+    t0, q0 = ch(f"tau_{ANYMAL.joints[0]}"), ch(f"qd_{ANYMAL.joints[0]}")
+    cot, ok_cot = cost_of_transport(x[:, t0:t0 + 12], x[:, q0:q0 + 12], mass, v_g, centers, window)
+    valid = ok & ok_slip & ok_cot
+    out = np.stack([base[:, 0], base[:, 1], slip, base[:, 2], cot], axis=1).astype(np.float32)
+    return np.where(valid[:, None], out, 0.0).astype(np.float32), valid
+
+
+def physical_targets(schema: RobotSchema, samples, centers, window: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """A robot's targets (``schema.targets`` order) and their validity: ``window_targets`` for the wheeled
+    robot, ``legged_targets`` for the legged one."""
+    if schema.name == "anymal":
+        return legged_targets(samples, centers, window)
+    return window_targets(samples, centers, window=window)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -8,7 +8,12 @@ Topics (``TOPICS``):
 - ``/imu`` sensor_msgs/msg/Imu, 100 Hz: orientation (from roll, pitch, yaw, ZYX), angular_velocity = gyro,
   linear_acceleration = IMU specific force (body frame, gravity included). Covariances 0 (unknown).
 - ``/joint_states`` sensor_msgs/msg/JointState, 100 Hz: the four wheels ``WHEEL_JOINTS``; position = the
-  wheel velocity integrated from 0 at the episode start (rad), velocity (rad/s), effort (Nm).
+  wheel velocity integrated from 0 at the episode start (rad), velocity (rad/s), effort (Nm). The legged
+  robot (metadata ``robot`` = ``anymal``): its 12 joints ``ANYMAL_JOINTS``, position, velocity and effort
+  as measured.
+- legged only: ``/foot_contacts`` std_msgs/msg/Float32MultiArray, 100 Hz: 1 / 0 per foot (LF, RF, LH, RH),
+  and ``/foot_velocities`` (the same type): the world-frame velocity of each foot's contact point, 12
+  values (LF x y z, RF ..., RH ...).
 - ``/odom`` nav_msgs/msg/Odometry, 100 Hz, frame ``odom``, child ``base_link``: pose = base position and
   orientation; twist.linear = body-frame velocity (at the IMU), twist.angular = gyro.
 - ``/camera/image/compressed`` sensor_msgs/msg/CompressedImage, camera rate (10 Hz): ``RGB_FORMAT`` (PNG).
@@ -27,10 +32,11 @@ Metadata record ``"episode"`` (``META_NAME``): string values (``EpisodeRecord.me
 ``end_reason`` and ``schema_version``; the collector adds robot, world, route, seed, ids, the env config
 as JSON and package versions.
 
-``read_episode`` rebuilds the 21 ``PROPRIO_CHANNELS`` of each 100 Hz sample: acc and gyro from ``/imu``,
-roll/pitch/yaw from its quaternion, velocity from ``/odom``, wheel speeds and torques from
-``/joint_states``, and ground speed recomputed as the horizontal norm of R(q) @ body velocity (the sim's
-definition). Anything malformed raises ``EpisodeError`` naming the file, the topic and the time.
+``read_episode`` rebuilds the proprio channels of each 100 Hz sample (the robot schema's: 21 for the
+Husky, 65 for the legged robot): acc and gyro from ``/imu``, roll/pitch/yaw from its quaternion, velocity
+from ``/odom``, wheel speeds and torques (legged: joint positions, velocities, torques) from
+``/joint_states``, the legged foot topics, and ground speed recomputed as the horizontal norm of R(q) @ body
+velocity (the sim's definition). Anything malformed raises ``EpisodeError`` naming the file, the topic and the time.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from feelwm_jax.geometry import ground_speed, quat_from_rpy, rpy_from_quat
-from feelwm_jax.schema import ACTION_LABELS, PROPRIO_CHANNELS, WHEEL_JOINTS
+from feelwm_jax.schema import ACTION_LABELS, LEGS, RobotSchema, robot_schema
 
 SCHEMA_VERSION = "1"
 META_NAME = "episode"
@@ -64,6 +70,22 @@ TOPICS = {
     ACTION: "std_msgs/msg/Float32MultiArray", CMD_VEL: "geometry_msgs/msg/TwistStamped", EVENTS: "std_msgs/msg/String",
 }
 SAMPLE_TOPICS = (IMU, JOINTS, ODOM)  # 100 Hz, one message each per proprio sample
+FOOT_CONTACTS, FOOT_VEL = "/foot_contacts", "/foot_velocities"
+LEGGED_TOPICS = {FOOT_CONTACTS: "std_msgs/msg/Float32MultiArray", FOOT_VEL: "std_msgs/msg/Float32MultiArray"}
+
+
+def episode_topics(robot: str) -> dict[str, str]:
+    """The topics (name -> type) an episode of ``robot`` holds."""
+    return {**TOPICS, **LEGGED_TOPICS} if robot_schema(robot).name == "anymal" else dict(TOPICS)
+
+
+def _sample_topics(robot: str) -> tuple[str, ...]:
+    return SAMPLE_TOPICS + (tuple(LEGGED_TOPICS) if robot == "anymal" else ())
+
+
+def record_schema(meta: dict) -> RobotSchema:
+    """The robot schema an episode's metadata names (``robot``; episodes before the legged robot: husky)."""
+    return robot_schema(meta.get("robot", "husky"))
 
 # ------------------------------------------------------------------------------ ROS 2 message definitions
 # The standard definitions (comments dropped), concatenated as rosbag2 stores them in ros2msg schemas.
@@ -130,9 +152,9 @@ class EpisodeRecord:
     """One episode in numpy. S 100 Hz samples, F camera frames, A control steps; times in s from the reset.
 
     meta: str -> str, the MCAP ``episode`` metadata (robot, world, route, seed, ...).
-    sample_times [S] float64; samples [S, 21] float32 in ``PROPRIO_CHANNELS`` order; positions [S, 3] base
-    position (m, world frame) at each sample. frame_times [F]; rgb [F, H, W, 3] uint8; depth [F, H, W]
-    float32 m. action_times [A] (the start of each control step); actions [A, 4] (dx, dy, dpsi, dt);
+    sample_times [S] float64; samples [S, C] float32 in the robot schema's ``proprio_channels`` order;
+    positions [S, 3] base position (m, world frame) at each sample. frame_times [F]; rgb [F, H, W, 3] uint8;
+    depth [F, H, W] float32 m. action_times [A] (the start of each control step); actions [A, 4] (dx, dy, dpsi, dt);
     commands [A, 2] (v, omega). failures: (kind, time s) per failure. end_reason: a failure kind,
     "arrived", "timeout" or "left_map".
     """
@@ -157,7 +179,10 @@ class EpisodeRecord:
     def validate(self, path="<record>") -> None:
         """Shapes, dtypes, finite values and strictly increasing times; raises EpisodeError."""
         s, f, a = len(self.sample_times), len(self.frame_times), len(self.action_times)
-        c = len(PROPRIO_CHANNELS)
+        try:
+            c = len(record_schema(self.meta).proprio_channels)
+        except ValueError as e:
+            raise EpisodeError(path, None, None, str(e)) from None
         checks = [
             (IMU, self.samples.shape == (s, c), f"samples {self.samples.shape}, want ({s}, {c})"),
             (ODOM, self.positions.shape == (s, 3), f"positions {self.positions.shape}, want ({s}, 3)"),
@@ -230,17 +255,31 @@ def _png(img: np.ndarray) -> bytes:
 
 
 def _message_stream(rec: EpisodeRecord):
-    """(log_time_ns, topic, message dict) in log-time order (ties: the TOPICS order)."""
+    """(log_time_ns, topic, message dict) in log-time order (ties: the ``episode_topics`` order)."""
     s_ns, f_ns, a_ns = _to_ns(rec.sample_times), _to_ns(rec.frame_times), _to_ns(rec.action_times)
+    schema = record_schema(rec.meta)
+    legged = schema.name == "anymal"
     smp = np.asarray(rec.samples, np.float64)
+    ch = schema.index
     quat = quat_from_rpy(smp[:, 9:12]).tolist()
     acc, gyro, vel = smp[:, 0:3].tolist(), smp[:, 3:6].tolist(), smp[:, 6:9].tolist()
-    wvel, wtrq = smp[:, 12:16].tolist(), smp[:, 16:20].tolist()
-    dt = np.diff(s_ns, prepend=0) / 1e9
-    wpos = np.cumsum(smp[:, 12:16] * dt[:, None], axis=0).tolist()
+    if legged:
+        j0 = ch(f"q_{schema.joints[0]}")
+        jpos, jvel, jtrq = (smp[:, j0 + 12 * k:j0 + 12 * (k + 1)].tolist() for k in range(3))
+        c0, v0 = ch(f"contact_{LEGS[0]}"), ch(f"foot_vx_{LEGS[0]}")
+        contacts, foot_v = smp[:, c0:c0 + 4].tolist(), smp[:, v0:v0 + 12].tolist()
+        contact_layout = {"dim": [{"label": ",".join(LEGS), "size": 4, "stride": 4}], "data_offset": 0}
+        foot_layout = {"dim": [{"label": ",".join(LEGS), "size": 4, "stride": 12},
+                               {"label": "x,y,z", "size": 3, "stride": 3}], "data_offset": 0}
+    else:
+        w0 = ch("wheel_vel_fl")
+        jvel, jtrq = smp[:, w0:w0 + 4].tolist(), smp[:, w0 + 4:w0 + 8].tolist()
+        dt = np.diff(s_ns, prepend=0) / 1e9
+        jpos = np.cumsum(smp[:, w0:w0 + 4] * dt[:, None], axis=0).tolist()
+    names = list(schema.joints)
     pos = np.asarray(rec.positions, np.float64).tolist()
     zeros9, zeros36 = [0.0] * 9, [0.0] * 36
-    order = {t: i for i, t in enumerate(TOPICS)}
+    order = {t: i for i, t in enumerate(episode_topics(schema.name))}
 
     def samples():
         for i, ns in enumerate(s_ns.tolist()):
@@ -249,12 +288,15 @@ def _message_stream(rec: EpisodeRecord):
                 "angular_velocity": _xyz(gyro[i]), "angular_velocity_covariance": zeros9,
                 "linear_acceleration": _xyz(acc[i]), "linear_acceleration_covariance": zeros9}
             yield ns, order[JOINTS], JOINTS, {
-                "header": _stamp(ns, "base_link"), "name": list(WHEEL_JOINTS), "position": wpos[i],
-                "velocity": wvel[i], "effort": wtrq[i]}
+                "header": _stamp(ns, "base_link"), "name": names, "position": jpos[i],
+                "velocity": jvel[i], "effort": jtrq[i]}
             yield ns, order[ODOM], ODOM, {
                 "header": _stamp(ns, "odom"), "child_frame_id": "base_link",
                 "pose": {"pose": {"position": _xyz(pos[i]), "orientation": _quat(quat[i])}, "covariance": zeros36},
                 "twist": {"twist": {"linear": _xyz(vel[i]), "angular": _xyz(gyro[i])}, "covariance": zeros36}}
+            if legged:
+                yield ns, order[FOOT_CONTACTS], FOOT_CONTACTS, {"layout": contact_layout, "data": contacts[i]}
+                yield ns, order[FOOT_VEL], FOOT_VEL, {"layout": foot_layout, "data": foot_v[i]}
 
     def frames():
         depth = np.nan_to_num(np.asarray(rec.depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
@@ -309,10 +351,11 @@ def write_episode(path, record: EpisodeRecord, validate: bool = True) -> Path:
     try:
         with open(tmp, "wb") as f:
             writer = Writer(f, chunk_size=CHUNK_BYTES)
-            schemas = {t: writer.register_msgdef(t, msgdef_text(t)) for t in sorted(set(TOPICS.values()))}
-            seq = dict.fromkeys(TOPICS, 0)
+            topics = episode_topics(record_schema(record.meta).name)
+            schemas = {t: writer.register_msgdef(t, msgdef_text(t)) for t in sorted(set(topics.values()))}
+            seq = dict.fromkeys(topics, 0)
             for ns, topic, msg in _message_stream(record):
-                writer.write_message(topic, schemas[TOPICS[topic]], msg, log_time=ns, publish_time=ns,
+                writer.write_message(topic, schemas[topics[topic]], msg, log_time=ns, publish_time=ns,
                                      sequence=seq[topic])
                 seq[topic] += 1
             writer.add_metadata(META_NAME, meta)
@@ -386,8 +429,8 @@ def read_episode(path) -> EpisodeRecord:
     from mcap_ros2.decoder import DecoderFactory
 
     path = Path(path)
-    times: dict[str, list[int]] = {t: [] for t in TOPICS}
     imu, joints, odom, rgb, depth, act, cmd, events = [], [], [], [], [], [], [], []
+    contacts, foot_v = [], []
     meta = None
     try:
         with open(path, "rb") as f:
@@ -395,20 +438,29 @@ def read_episode(path) -> EpisodeRecord:
             summary = reader.get_summary()
             if summary is None:
                 raise EpisodeError(path, None, None, "MCAP has no summary section (not written by write_episode)")
+            for m in reader.iter_metadata():
+                if m.name == META_NAME:
+                    meta = dict(m.metadata)
+            if meta is None:
+                raise EpisodeError(path, None, None, f"no {META_NAME!r} metadata record")
+            try:
+                robot = record_schema(meta)
+            except ValueError as e:
+                raise EpisodeError(path, None, None, f"metadata: {e}") from None
+            legged = robot.name == "anymal"
+            topics = episode_topics(robot.name)
+            times: dict[str, list[int]] = {t: [] for t in topics}
             present = {c.topic: c for c in summary.channels.values()}
             st = summary.statistics
             span = (f"; the file spans t={st.message_start_time / 1e9:.3f}..{st.message_end_time / 1e9:.3f} s"
                     if st else "")
-            for topic, datatype in TOPICS.items():
+            for topic, datatype in topics.items():
                 if topic not in present:
                     raise EpisodeError(path, topic, None,
                                        f"missing topic (the file has {', '.join(sorted(present)) or 'none'}{span})")
                 schema = summary.schemas.get(present[topic].schema_id)
                 if schema is None or schema.name != datatype:
                     raise EpisodeError(path, topic, None, f"type {schema.name if schema else None}, want {datatype}")
-            for m in reader.iter_metadata():
-                if m.name == META_NAME:
-                    meta = dict(m.metadata)
             for _, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
                 topic, ns = channel.topic, message.log_time
                 if topic not in times:
@@ -418,9 +470,15 @@ def read_episode(path) -> EpisodeRecord:
                     o, w, a = msg.orientation, msg.angular_velocity, msg.linear_acceleration
                     imu.append((o.w, o.x, o.y, o.z, w.x, w.y, w.z, a.x, a.y, a.z))
                 elif topic == JOINTS:
-                    if tuple(msg.name) != WHEEL_JOINTS:
-                        raise EpisodeError(path, topic, ns / 1e9, f"joints {list(msg.name)}, want {WHEEL_JOINTS}")
-                    joints.append((*msg.velocity, *msg.effort))
+                    if tuple(msg.name) != robot.joints:
+                        raise EpisodeError(path, topic, ns / 1e9, f"joints {list(msg.name)}, want "
+                                                                  f"{list(robot.joints)}")
+                    joints.append((*msg.position, *msg.velocity, *msg.effort) if legged
+                                  else (*msg.velocity, *msg.effort))
+                elif topic == FOOT_CONTACTS:
+                    contacts.append(tuple(msg.data))
+                elif topic == FOOT_VEL:
+                    foot_v.append(tuple(msg.data))
                 elif topic == ODOM:
                     p, v = msg.pose.pose.position, msg.twist.twist.linear
                     odom.append((p.x, p.y, p.z, v.x, v.y, v.z))
@@ -443,13 +501,10 @@ def read_episode(path) -> EpisodeRecord:
     except Exception as e:
         # The seeking reader reads chunks ahead, so the place is found by a linear scan.
         raise _corrupt(path, e) from e
-    if meta is None:
-        raise EpisodeError(path, None, None, f"no {META_NAME!r} metadata record")
-
     ns = {t: np.asarray(v, np.int64) for t, v in times.items()}
-    for topic in TOPICS:
+    for topic in topics:
         _check_times(path, topic, ns[topic], strict=topic != EVENTS)
-    for topic in SAMPLE_TOPICS[1:]:
+    for topic in _sample_topics(robot.name)[1:]:
         a, b = ns[IMU], ns[topic]
         if len(a) != len(b) or np.any(a != b):
             k = min(len(a), len(b))
@@ -477,10 +532,22 @@ def read_episode(path) -> EpisodeRecord:
     sample_times = ns[IMU] / 1e9
     imu_a, jnt, odo = np.asarray(imu, np.float64), np.asarray(joints, np.float64), np.asarray(odom, np.float64)
     _check_finite(path, IMU, imu_a, sample_times)
-    if jnt.shape[1:] != (8,):
-        raise EpisodeError(path, JOINTS, None, f"joint arrays of shape {jnt.shape[1:]}, want 4 velocities + 4 efforts")
+    nj = len(robot.joints)
+    want = (3 * nj,) if legged else (2 * nj,)
+    if jnt.shape[1:] != want:
+        raise EpisodeError(path, JOINTS, None, f"joint arrays of shape {jnt.shape[1:]}, want {nj} "
+                                               + ("positions, velocities and efforts" if legged else
+                                                  "velocities + efforts"))
     _check_finite(path, JOINTS, jnt, sample_times)
     _check_finite(path, ODOM, odo, sample_times)
+    extra = []
+    if legged:
+        for topic, rows, width in ((FOOT_CONTACTS, contacts, 4), (FOOT_VEL, foot_v, 12)):
+            arr = np.asarray(rows, np.float64)
+            if arr.shape[1:] != (width,):
+                raise EpisodeError(path, topic, None, f"arrays of shape {arr.shape[1:]}, want ({width},)")
+            _check_finite(path, topic, arr, sample_times)
+            extra.append(arr)
     q = imu_a[:, 0:4]
     norm = np.linalg.norm(q, axis=1)
     bad = np.nonzero(np.abs(norm - 1.0) > 1e-3)[0]
@@ -488,7 +555,7 @@ def read_episode(path) -> EpisodeRecord:
         raise EpisodeError(path, IMU, sample_times[bad[0]], f"orientation quaternion of norm {norm[bad[0]]:.4f}")
     q = q / norm[:, None]
     vel = odo[:, 3:6]
-    samples = np.concatenate([imu_a[:, 7:10], imu_a[:, 4:7], vel, rpy_from_quat(q), jnt,
+    samples = np.concatenate([imu_a[:, 7:10], imu_a[:, 4:7], vel, rpy_from_quat(q), jnt, *extra,
                               ground_speed(q, vel)[:, None]], axis=1).astype(np.float32)
 
     failures, end_reason = [], meta.get("end_reason", "")
