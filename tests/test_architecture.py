@@ -115,7 +115,7 @@ def test_the_checks_catch_a_cycle_and_an_upward_edge():
 
 
 def test_shared_names_have_one_owner():
-    """The proprio channel list and the failure kinds are written out once (schema.py), not copied."""
+    """The proprio channel lists and the failure kinds are written out in schema.py (one per robot), not copied."""
     owners = {"acc_x": [], "rollover": []}
     for name, path in _modules().items():
         for node in ast.walk(ast.parse(path.read_text())):
@@ -124,7 +124,8 @@ def test_shared_names_have_one_owner():
                 for first in owners:
                     if values[:1] == [first] and len(values) > 3:
                         owners[first].append(name)
-    assert owners == {"acc_x": ["feelwm_jax.schema"], "rollover": ["feelwm_jax.schema"]}
+    assert {k: sorted(set(v)) for k, v in owners.items()} == {"acc_x": ["feelwm_jax.schema"],
+                                                             "rollover": ["feelwm_jax.schema"]}
 
 
 def test_argparse_only_in_the_cli():

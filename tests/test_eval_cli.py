@@ -99,6 +99,11 @@ def test_models_with_other_encoders_or_stats_are_not_evaluated_together(tmp_path
     assert other_encoder.encoder_desc == a.encoder_desc
     with pytest.raises(ValueError, match="another encoder"):
         shared_encoder([a, other_encoder])
+    # The loop feeds the simulated robot's channels: a Husky model (21) cannot drive the legged robot (65).
+    with pytest.raises(ValueError, match="simulated anymal gives 65"):
+        shared_encoder([a], robot="anymal")
+    legged = dataclasses.replace(a, model_cfg=dataclasses.replace(a.model_cfg, proprio_channels=65))
+    assert shared_encoder([legged], robot="anymal")[0] is a.encoder
 
 
 def test_every_method_and_metric_is_reported(evaluated):

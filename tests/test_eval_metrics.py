@@ -116,6 +116,15 @@ def test_failure_before_arriving_is_no_success():
     assert episode_metrics(poses, acc, ROUTE, failures={"rollover": -1.0})["success"] is True
     with pytest.raises(ValueError, match="unknown failure kind"):
         episode_metrics(poses, acc, ROUTE, failures={"flip": 1.0})
+    # The legged robot's kinds: a fall counts there, and is unknown to the wheeled robot.
+    from feelwm_jax.schema import ANYMAL
+
+    m = episode_metrics(poses, acc, ROUTE, failures={"fall": 12.0}, failure_kinds=ANYMAL.failures)
+    assert m["fall"] and m["failure"] and not m["rollover"] and m["success"] is False
+    with pytest.raises(ValueError, match="unknown failure kind"):
+        episode_metrics(poses, acc, ROUTE, failures={"fall": 12.0})
+    agg = aggregate([m, episode_metrics(poses, acc, ROUTE, failure_kinds=ANYMAL.failures)])
+    assert agg["fall"]["mean"] == 0.5 and agg["failure"]["mean"] == 0.5
 
 
 def test_time_limit():

@@ -66,6 +66,8 @@ ANYMAL = RobotSchema(
 )
 
 ROBOTS = {r.name: r for r in (HUSKY, ANYMAL)}
+# Every robot's failure kinds, in one order (reports that mix robots, or do not know which, list these).
+ALL_FAILURES = tuple(dict.fromkeys(ANYMAL.failures + HUSKY.failures))
 
 
 def robot_schema(name: str) -> RobotSchema:

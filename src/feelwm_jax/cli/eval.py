@@ -28,7 +28,7 @@ from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_que
 from feelwm_jax.eval.physical import evaluate_physical
 from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
-from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import load_route, section
 
@@ -40,13 +40,14 @@ def cmd_eval_closed_loop(args) -> int:
         raise UserError("nothing to evaluate: give --ckpt and/or --controllers")
     try:
         models = [load_model(c, args.dataset) for c in args.ckpt]
+        channels = len(robot_schema(args.robot).proprio_channels)
         if models:
-            encoder, stats = shared_encoder(models)
+            encoder, stats = shared_encoder(models, args.robot)
         else:  # model-free methods only: the encoder they see goal images with, no proprio statistics
             sizes = encoders.options_for(get_preset("cpu").model)  # the cpu preset's token grid and width
             encoder = encoders.load(args.encoder, args.encoder_weights,
                                     **(sizes if args.encoder != encoders.CONV else {}))
-            stats = (np.zeros(len(PROPRIO_CHANNELS), np.float32), np.ones(len(PROPRIO_CHANNELS), np.float32))
+            stats = (np.zeros(channels, np.float32), np.ones(channels, np.float32))
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
     methods, params = [], []
@@ -66,7 +67,8 @@ def cmd_eval_closed_loop(args) -> int:
         pcfg = _with_risk_floor(planner_for(models[0].model_cfg, args.candidates, args.iterations), args)
     else:
         pcfg = plan.PlannerConfig(num_candidates=args.candidates, iterations=args.iterations)
-    notes = [f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
+    notes = [f"robot: {args.robot}",
+             f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
              f"encoder: {encoder.spec.name}" + (f"; dataset {models[0].dataset}" if models else
                                                  f" ({encoder.spec.weights or 'training-free'})")]
     mesh = worlds_mesh(args)
@@ -80,7 +82,7 @@ def cmd_eval_closed_loop(args) -> int:
                               routes_for(args.route, args.until_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                               goals_dir=args.goals_dir, notes=notes,
-                              time_limit_s=args.time_limit, mesh=mesh)
+                              time_limit_s=args.time_limit, mesh=mesh, env_cfg=EnvConfig(robot=args.robot))
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
@@ -275,6 +277,8 @@ def _register_eval(add) -> None:
     c.add_argument("--dataset", default=None, help="the dataset the checkpoints were trained on (default: the one "
                    "recorded in the checkpoint)")
     c.add_argument("--route", nargs="+", default=["forest"], help="park, forest, hill")
+    c.add_argument("--robot", choices=["husky", "anymal"], default="husky",
+                   help="the simulated robot: husky (wheeled) or anymal (legged); checkpoints must be trained on it")
     c.add_argument("--lambda-fail", type=float, nargs="+", default=[1.0], help="risk weight(s) of the score")
     _risk_floor_arg(c)
     c.add_argument("--controllers", nargs="*", default=["reference", "straight", "oracle"],

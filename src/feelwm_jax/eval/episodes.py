@@ -23,7 +23,6 @@ from feelwm_jax.eval.closed_loop import PLAN_INFO, ClosedLoop, LoopConfig
 from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.eval.goals import GoalSet
 from feelwm_jax.eval.metrics import aggregate, episode_metrics
-from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.routes import Route, as_route
 from feelwm_jax.sim.world import build_world, with_routes
@@ -82,12 +81,12 @@ def start_poses(route, episodes: int, seed: int, lateral_m: float, yaw_rad: floa
     return np.asarray(out, np.float32)
 
 
-def _end_of(out, i, w) -> tuple[str, dict | None]:
+def _end_of(out, i, w, kinds) -> tuple[str, dict | None]:
     failed = out["failed"][i, w]
     if failed.any():
         j = int(np.argmin(np.where(out["failure_time"][i, w] >= 0, out["failure_time"][i, w], np.inf)))
         p = out["pose"][i, w]
-        return "failure", {"kind": FAILURES[j], "time": float(out["failure_time"][i, w, j]), "x": float(p[0]),
+        return "failure", {"kind": kinds[j], "time": float(out["failure_time"][i, w, j]), "x": float(p[0]),
                            "y": float(p[1])}
     if out["arrived"][i, w]:
         return "arrived", None
@@ -148,7 +147,7 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
 
     def progress(steps: int, out: dict, ended: list[tuple[int, int]]) -> None:
         for w, i in ended:
-            ends[_end_of(out, i, w)[0]] += 1
+            ends[_end_of(out, i, w, env.schema.failures)[0]] += 1
         ends["ended"] += len(ended)
         now = time.perf_counter()
         log(f"[eval {route_name}] t={steps * dt:5.1f} s  episodes ended {ends['ended']}/{b} "
@@ -164,15 +163,15 @@ def run_route(route, methods, params, encoder, proprio_stats, goals: GoalSet, ep
         m_i, e = divmod(w, episodes)
         t_end = end_step[w] if end_step[w] >= 0 else len(cat["pose"]) - 1
         sl = slice(0, t_end + 1)
-        end, failure = _end_of(cat, t_end, w) if end_step[w] >= 0 else ("unfinished", None)
+        end, failure = _end_of(cat, t_end, w, env.schema.failures) if end_step[w] >= 0 else ("unfinished", None)
         if end == "timeout" and cat["time"][t_end, w] < route.time_limit_s - dt:
             end = "left_map"  # the env also ends an episode at the map's edge
         ftimes = None
         if failure:  # every kind that fired, with its time
-            ftimes = {k: float(cat["failure_time"][t_end, w, j]) for j, k in enumerate(FAILURES)
+            ftimes = {k: float(cat["failure_time"][t_end, w, j]) for j, k in enumerate(env.schema.failures)
                       if cat["failed"][t_end, w, j]}
         metrics = episode_metrics(cat["pose"][sl, w], cat["acc_z"][sl, w].reshape(-1), route, ftimes, dt=dt,
-                                  success_radius=cfg.goal_radius, t0=dt)
+                                  success_radius=cfg.goal_radius, t0=dt, failure_kinds=env.schema.failures)
         frames = None
         if w in video:
             frames = cat["rgb"][sl, video.index(w)]

@@ -28,7 +28,6 @@ from feelwm_jax.encoders import preprocess
 from feelwm_jax.eval import say
 from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.paths import envs_dir
-from feelwm_jax.schema import FAILURES
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import make_drive_chunk, reference_action
 from feelwm_jax.sim.routes import as_route
@@ -146,7 +145,7 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
             frames[k].append(out[k])
         for w, i in ended:
             if out["failed"][i, w].any():
-                failed_at[w] = [FAILURES[j] for j in np.flatnonzero(out["failed"][i, w])]
+                failed_at[w] = [env.schema.failures[j] for j in np.flatnonzero(out["failed"][i, w])]
             elif not out["arrived"][i, w]:
                 failed_at[w] = ["did not reach the final goal (time limit or map edge)"]
         routes_done[0] += len(ended)

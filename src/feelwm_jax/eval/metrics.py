@@ -18,7 +18,8 @@ Per episode (:func:`episode_metrics`):
   over the episode's 100 Hz samples.
 * ``yaw_vibration`` -- mean absolute heading rate (rad/s) from the logged poses: yaw is unwrapped, then
   ``mean(|diff(yaw)|) / dt``, so a wrap through +-pi is no spike.
-* one boolean per failure kind in ``FAILURES`` (rollover, collision, stall, diverged), plus ``failure``
+* one boolean per failure kind of the robot (``failure_kinds``: the Husky's ``FAILURES`` rollover,
+  collision, stall, diverged by default; the legged robot adds fall), plus ``failure``
   (any), ``time_to_goal`` (s, or None when not successful) and ``duration`` (s, time of the last pose).
 
 Time convention: pose ``i`` is at time ``t0 + i * dt`` (``t0 = 0``: pose 0 is the start pose; pass
@@ -48,26 +49,26 @@ import numpy as np
 from scipy import stats
 
 from feelwm_jax.geometry import project_on_polyline
-from feelwm_jax.schema import FAILURES
+from feelwm_jax.schema import ALL_FAILURES, FAILURES
 
 Z95 = 1.959963984540054  # standard normal 0.975 quantile
 
-RATE_METRICS = ("success", "failure", *FAILURES)
+RATE_METRICS = ("success", "failure", *FAILURES)  # the wheeled robot's; ``aggregate`` adds any other kind
 CONTINUOUS_METRICS = ("progress", "closest_to_goal", "cross_track", "roughness", "yaw_vibration", "duration")
 
 
 # ------------------------------------------------------------------------------------------- per episode
 
 
-def _failure_times(failures) -> dict[str, float | None]:
+def _failure_times(failures, kinds=FAILURES) -> dict[str, float | None]:
     """Earliest time per failure kind, from a dict kind -> time/None or an iterable of (kind, time)."""
-    out: dict[str, float | None] = {f: None for f in FAILURES}
+    out: dict[str, float | None] = {f: None for f in kinds}
     if failures is None:
         return out
     items = failures.items() if isinstance(failures, Mapping) else failures
     for kind, t in items:
         if kind not in out:
-            raise ValueError(f"unknown failure kind {kind!r}; valid: {', '.join(FAILURES)}")
+            raise ValueError(f"unknown failure kind {kind!r}; valid: {', '.join(kinds)}")
         if t is None:
             continue
         t = float(t)
@@ -82,13 +83,13 @@ def _get(route, key):
 
 
 def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success_radius: float = 1.0,
-                    t0: float = 0.0, corridor_m: float = 3.0) -> dict:
+                    t0: float = 0.0, corridor_m: float = 3.0, failure_kinds=FAILURES) -> dict:
     """Metrics of one episode.
 
     poses: [T, 6+] (x, y, z, roll, pitch, yaw, ...) or [T, 3] (x, y, yaw) at the control rate ``dt``.
     acc_z: [S] vertical acceleration at 100 Hz. route: a :class:`~feelwm_jax.sim.routes.Route` or any
     object/mapping with ``reference`` [K, 2], ``goals`` [G, 2] and ``time_limit_s``. failures: dict kind ->
-    time (s) or None, or a list of (kind, time) pairs; kinds from ``FAILURES``.
+    time (s) or None, or a list of (kind, time) pairs; kinds from ``failure_kinds`` (the robot schema's).
     """
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 2 or poses.shape[0] < 1 or poses.shape[1] in (4, 5) or poses.shape[1] < 3:
@@ -110,7 +111,7 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
     progress = min(100.0, 100.0 * float(s.max()) / length) if length > 0 and s.size else 0.0
 
     # failures and success
-    ftimes = _failure_times(failures)
+    ftimes = _failure_times(failures, failure_kinds)
     first_failure = min((t for t in ftimes.values() if t is not None), default=math.inf)
     dist = np.linalg.norm(xy - goals[-1], axis=1)
     counts = (times < first_failure) & (times <= time_limit + 1e-9)
@@ -126,8 +127,8 @@ def episode_metrics(poses, acc_z, route, failures=None, dt: float = 0.1, success
 
     out = {"success": success, "progress": progress, "closest_to_goal": closest, "cross_track": cross_track,
            "roughness": roughness, "yaw_vibration": yaw_vibration}
-    out.update({f: ftimes[f] is not None for f in FAILURES})
-    out["failure"] = any(out[f] for f in FAILURES)
+    out.update({f: ftimes[f] is not None for f in failure_kinds})
+    out["failure"] = any(out[f] for f in failure_kinds)
     out["time_to_goal"] = time_to_goal
     out["duration"] = float(times[-1])
     return out
@@ -169,7 +170,8 @@ def aggregate(episodes: Iterable[Mapping]) -> dict:
     eps = list(episodes)
     n = len(eps)
     out: dict = {"n": n}
-    for key in RATE_METRICS:
+    extra = [f for f in ALL_FAILURES if f not in RATE_METRICS and eps and all(f in e for e in eps)]
+    for key in (*RATE_METRICS, *extra):
         k = sum(bool(e[key]) for e in eps)
         lo, hi = wilson_interval(k, n)
         out[key] = {"mean": k / n if n else float("nan"), "low": lo, "high": hi, "n": n, "method": "wilson"}

@@ -34,7 +34,7 @@ from feelwm_jax.eval.episodes import run_route
 from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
 from feelwm_jax.eval.models import LoadedModel, load_model
 from feelwm_jax.eval.report import format_table, write_report
-from feelwm_jax.schema import PROPRIO_CHANNELS
+from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.world import build_world
 
@@ -109,22 +109,24 @@ def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
     return methods, tuple(params)
 
 
-def shared_encoder(models):
+def shared_encoder(models, robot: str = "husky"):
     """The one encoder and proprio statistics every model (a dict or a list of LoadedModel) was trained
     with: the loop encodes each camera frame once for all methods and standardizes proprio once. Models
     whose encoders differ in any parameter, or whose datasets' proprio statistics differ, are refused
-    (evaluating them together would feed some of them tokens or inputs they were not trained on)."""
+    (evaluating them together would feed some of them tokens or inputs they were not trained on), and so
+    are models whose proprio input is not the simulated ``robot``'s."""
 
     models = list(models.values()) if isinstance(models, dict) else list(models)
     if not models:
         raise ValueError("no models given")
     first = models[0]
 
+    channels = len(robot_schema(robot).proprio_channels)
     for m in models:
-        if m.model_cfg.proprio_channels != len(PROPRIO_CHANNELS):
+        if m.model_cfg.proprio_channels != channels:
             raise ValueError(f"{m.checkpoint} takes {m.model_cfg.proprio_channels} proprio channels (its dataset "
-                             f"{m.dataset} lacks some, e.g. an imported log), the simulator gives "
-                             f"{len(PROPRIO_CHANNELS)}: it cannot drive in the simulated loop")
+                             f"{m.dataset}: another robot, or a log lacking some), the simulated {robot} gives "
+                             f"{channels}: it cannot drive in this simulated loop")
     prints = [encoders.fingerprint(m.encoder) for m in models]
     for m, fp in zip(models[1:], prints[1:], strict=True):
         if fp != prints[0]:
@@ -143,18 +145,19 @@ def shared_encoder(models):
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
                     goal_spacing_m: float = GOAL_SPACING_M, goals_dir=None, title: str = "Closed-loop navigation",
-                    notes=(), time_limit_s: float | None = None, mesh=None, log=say):
+                    notes=(), time_limit_s: float | None = None, mesh=None, env_cfg=None, log=say):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults.
-    ``mesh``: split each route's worlds over its devices (``episodes.run_route``)."""
+    ``mesh``: split each route's worlds over its devices (``episodes.run_route``); ``env_cfg``: the world
+    and robot (default: ``EnvConfig()``, the Husky)."""
 
     routes = [as_route(r) for r in routes]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m, log=log)
+    goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m, env_cfg=env_cfg, log=log)
     results = []
     for r in routes:
         res = run_route(r, methods, params, encoder, proprio_stats, goals[r.name], episodes, planner_cfg, loop_cfg,
-                        seed=seed, time_limit_s=time_limit_s, mesh=mesh, log=log)
+                        seed=seed, time_limit_s=time_limit_s, mesh=mesh, env_cfg=env_cfg, log=log)
         results.append(res)
         # Written after every route, so a crash later keeps what was measured.
         write_report(out, results, build_world().terrain, title=title, notes=list(notes))

@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from feelwm_jax.eval.closed_loop import PLAN_INFO
-from feelwm_jax.schema import FAILURES
+from feelwm_jax.schema import ALL_FAILURES
 from feelwm_jax.sim.drive import write_video
 from feelwm_jax.sim.routes import load_route
 from feelwm_jax.sim.spec import SpecError
@@ -147,7 +147,7 @@ def _failures(r) -> str:
     parts = []
     for n in _names(r):
         ts = [t for t in r.traces if t.method == n]
-        kinds = {k: sum(bool(t.metrics.get(k)) for t in ts) for k in FAILURES}
+        kinds = {k: sum(bool(t.metrics.get(k)) for t in ts) for k in ALL_FAILURES}
         n_fail = sum(bool(t.metrics.get("failure")) for t in ts)
         detail = ", ".join(f"{k} {v}" for k, v in kinds.items() if v)
         parts.append(f"{n} {n_fail}/{len(ts)}" + (f" ({detail})" if detail else ""))
