@@ -38,9 +38,14 @@ def test_masses_joints_and_ranges(model):
     np.testing.assert_allclose(ranges["RH_HAA"], [-0.49, 0.72], atol=1e-3)
     np.testing.assert_allclose(ranges["LF_KFE"], [-9.42, 9.42], atol=1e-2)
     assert np.all(m.actuator_forcerange[:, 1] == 80) and np.all(m.actuator_gainprm[:, 0] == 150)
-    colliding = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)
-                 if m.geom_contype[g] and m.geom_bodyid[g] != 0]
-    assert sorted(colliding) == sorted(f"{leg}_foot" for leg in LEGS)  # only the feet collide
+    # Only the feet stand on the ground (contype bit 1); the trunk's boxes (bit 2) touch obstacles only.
+    ground = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)
+              if m.geom_contype[g] & 1 and m.geom_bodyid[g] != 0]
+    assert sorted(ground) == sorted(f"{leg}_foot" for leg in LEGS)
+    obstacle_only = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)
+                     if m.geom_contype[g] == 2]
+    assert sorted(obstacle_only) == ["trunk", "trunk_front", "trunk_rear"]
+    assert all(m.geom_conaffinity[g] == 0 for g in range(m.ngeom) if m.geom_contype[g] == 2)
 
 
 def test_keyframe_forward_kinematics_and_joint_signs(model):

@@ -42,13 +42,14 @@ def _drive(world, cmd, seconds):
 def test_trot_in_place_forward_and_turning(world):
     pos, yaw, up = _drive(world, (0.0, 0.0, 0.0), 5.0)
     assert up > 0.95 and np.hypot(*pos[-1, :2]) < 0.3 and abs(pos[-1, 2] - 0.56) < 0.05  # trots on the spot
-    # Upright throughout (the trunk tilts up to 22-28 deg at the trot's worst moment, measured; a fall is > 60).
+    # Upright throughout: the trunk tilts <= 8 deg (measured; 22-28 deg when the feet were levelled in pitch and
+    # roll, see TrotConfig.level_pitch), so up > 0.97 (14 deg); a fall is > 60.
     pos, yaw, up = _drive(world, (0.5, 0.0, 0.0), 10.0)
-    assert up > 0.85 and pos[-1, 0] > 3.0  # walks forward (measured: 3.6 m in 10 s, 0.4 m/s for 0.5 asked)
+    assert up > 0.97 and pos[-1, 0] > 3.0  # walks forward (measured: 3.3 m in 10 s, 0.37 m/s for 0.5 asked)
     _, yaw, up = _drive(world, (0.0, 0.0, 0.8), 8.0)
-    assert up > 0.85 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 4.9 rad in 8 s)
+    assert up > 0.97 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 4.8 rad in 8 s)
     _, yaw, up = _drive(world, (0.3, 0.0, -0.5), 8.0)
-    assert up > 0.85 and yaw[-1] < -2.0  # and a negative one right (-3.3 rad)
+    assert up > 0.97 and yaw[-1] < -2.0  # and a negative one right (-2.8 rad)
 
 
 def test_tracking_error_of_a_known_run():
@@ -57,3 +58,32 @@ def test_tracking_error_of_a_known_run():
            "cmd": np.tile([0.6, 0.0, 0.0], (len(t), 1))}
     err = lo.tracking_error(run)
     assert err["vx_mean"] == pytest.approx(0.5) and err["vx_rms"] == pytest.approx(0.1) and err["wz_rms"] == 0.0
+
+
+def test_terrain_bench_helpers_on_known_inputs():
+    """benchmarks/legged_terrain.py's pieces: the slope strips, the tracking error and the fall count."""
+    from feelwm_jax.bench import legged
+
+    t = legged.slope_terrain((0.0, 20.0))
+    assert float(t.height_at(10.0, 8.0)) == pytest.approx(0.0)
+    assert float(t.height_at(10.0, 24.0)) - float(t.height_at(5.0, 24.0)) == pytest.approx(5 * np.tan(np.deg2rad(20)),
+                                                                                         rel=1e-4)
+    starts = legged.slope_starts((0.0, 20.0), 2)
+    assert len(starts) == 12 and all(16.0 * (a > 0) < y < 16.0 * (1 + (a > 0)) for a, _, _, y, _ in starts)
+    # One world walking +x at 0.4 m/s for 3 s under a 0.5 m/s command, a second one still: both scored after 1 s.
+    n, dt = 30, 0.1
+    x = np.stack([0.4 * dt * np.arange(1, n + 1), np.zeros(n)], -1)
+    pose = np.zeros((n, 2, 6))
+    pose[:, 0, :2] = x
+    log = {"pose": pose, "command": np.tile([[0.5, 0.0], [0.0, 0.0]], (n, 1, 1)), "episode": np.zeros((n, 2), int),
+           "time": np.tile(dt * np.arange(1, n + 1)[:, None], (1, 2))}
+    tr = legged._tracking(log, dt, settle_s=1.0)
+    np.testing.assert_allclose(tr["vx_err"].reshape(-1, 2)[:, 0], -0.1, atol=1e-9)
+    np.testing.assert_allclose(tr["vx_err"].reshape(-1, 2)[:, 1], 0.0, atol=1e-9)
+    kinds = ("rollover", "fall", "collision")
+    done = np.zeros((n, 2), bool)
+    failed = np.zeros((n, 2, 3), bool)
+    done[5, 0], failed[5, 0] = True, [True, True, False]  # rolled and fell: one fall
+    done[9, 1], failed[9, 1, 2] = True, True  # a collision: not a fall
+    counts, falls = legged._failures({"done": done, "failed": failed}, kinds)
+    assert counts == {"rollover": 1, "fall": 1, "collision": 1} and falls == 1

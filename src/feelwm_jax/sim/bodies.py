@@ -73,6 +73,9 @@ class WheeledBody:
         return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3], vel,
                                 geo.rpy_from_quat(quat, jnp), wheels, torques, _ground_speed(quat, vel)])
 
+    def init_control_state(self):
+        return jnp.zeros((), jnp.float32)  # the yaw-rate integral
+
     def control(self, data, window, t, v, omega, ctrl_state, dt):
         """Wheel speeds for (v, omega), the yaw rate closed around the last gyro sample. ``ctrl_state``: the
         yaw-rate integral."""
@@ -124,15 +127,18 @@ class LeggedBody:
         return jnp.concatenate([sd[ids["imu_acc"]:ids["imu_acc"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3], vel,
                                 geo.rpy_from_quat(quat, jnp), *joints, contact, feet, _ground_speed(quat, vel)])
 
+    def init_control_state(self):
+        return jnp.zeros(3, jnp.float32)  # the slewed (vx, vy, yaw rate) the trot tracks
+
     def control(self, data, window, t, v, omega, ctrl_state, dt):
-        """Servo targets of the trot tracking (v, 0, omega) at episode time ``t`` (the trot clock), from the
-        IMU's orientation, velocity and rates. The trot keeps no state: ``ctrl_state`` passes through."""
-        del window, dt
+        """Servo targets of the trot tracking (v, 0, omega), slewed (``locomotion.slew_command``; the state),
+        at episode time ``t`` (the trot clock), from the IMU's orientation, velocity and rates."""
+        del window
         sd, ids = data.sensordata, self.ids
-        cmd = jnp.stack([v, jnp.zeros_like(v), omega])
+        cmd = lo.slew_command(self.trot, ctrl_state, jnp.stack([v, jnp.zeros_like(v), omega]), dt)
         ctrl, _ = lo.trot_control(self.trot, t, sd[ids["base_quat"]:ids["base_quat"] + 4],
                                   sd[ids["imu_vel"]:ids["imu_vel"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3], cmd)
-        return ctrl, ctrl_state
+        return ctrl, cmd.astype(ctrl_state.dtype)
 
     def extra_failures(self, data) -> dict:
         """``fall``: the trunk origin less than ``fall_height`` above the ground below it (standing: 0.54 m)."""

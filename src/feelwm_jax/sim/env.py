@@ -94,7 +94,7 @@ class _Substep(NamedTuple):
     stall_timer: jax.Array  # s the robot has been commanded but not moving
     time: jax.Array  # s into the episode
     distance: jax.Array  # m driven over the ground this episode
-    yaw_integral: jax.Array  # the wheeled yaw-rate controller's integral (the body's control state)
+    control_state: jax.Array  # the body's controller state (wheeled: the yaw-rate integral; legged: the slewed command)
     ground_speed_avg: jax.Array  # 0.25 s moving average of the ground speed (the stall test)
 
 
@@ -231,7 +231,7 @@ class RoughTerrainEnv:
             "failure_time": jnp.full(len(self.schema.failures), -1.0, jnp.float32),
             "stall_timer": zero,
             "command": jnp.zeros(2, jnp.float32),  # (v, omega) of the last action
-            "yaw_integral": zero,  # the body's control state (the wheeled yaw-rate controller's integral)
+            "control_state": self.body.init_control_state(),  # the body's controller state
             "ground_speed_avg": zero,  # moving average used by the stall monitor
             "arrived": jnp.zeros((), bool),  # within goal_radius of the final goal (ends the episode)
             "substep_xyz": jnp.tile(qpos[:3], (self.cfg.substeps, 1)),  # base position at each physics step
@@ -300,8 +300,8 @@ class RoughTerrainEnv:
         info = dict(state.info)
 
         def substep(c: _Substep, _):
-            data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = c
-            ctrl, yaw_int = self.body.control(data, window, t, v_cmd, omega_cmd, yaw_int, TIMESTEP)
+            data, window, samples, failed, ftime, stall_timer, t, dist, ctrl_state, ground_avg = c
+            ctrl, ctrl_state = self.body.control(data, window, t, v_cmd, omega_cmd, ctrl_state, TIMESTEP)
             data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
             prev_qpos, prev_qvel = data.qpos, data.qvel
             data = mjx.step(self.mjx_model, data)
@@ -333,14 +333,14 @@ class RoughTerrainEnv:
             failed = failed | now
             dist = dist + ground * TIMESTEP
             samples = jnp.minimum(samples + 1, window.shape[0])
-            out = _Substep(data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg)
+            out = _Substep(data, window, samples, failed, ftime, stall_timer, t, dist, ctrl_state, ground_avg)
             return out, data.qpos[:3]
 
         carry = _Substep(state.data, state.obs["proprio"], state.obs["samples"], info["failed"],
                          info["failure_time"], info["stall_timer"], info["time"], state.metrics["distance"],
-                         info["yaw_integral"], info["ground_speed_avg"])
+                         info["control_state"], info["ground_speed_avg"])
         carry, positions = jax.lax.scan(substep, carry, None, length=cfg.substeps)
-        data, window, samples, failed, ftime, stall_timer, t, dist, yaw_int, ground_avg = carry
+        data, window, samples, failed, ftime, stall_timer, t, dist, ctrl_state, ground_avg = carry
 
         route = info["route"]
         pose = self.pose(data)
@@ -355,7 +355,7 @@ class RoughTerrainEnv:
         left_map = left_map & ~jnp.any(failed)
         done = jnp.any(failed) | timeout | arrived | left_map
         info.update(substep_xyz=positions, time=t, failed=failed, failure_time=ftime, stall_timer=stall_timer,
-                    route_s=s_new, command=jnp.stack([v_cmd, omega_cmd]), yaw_integral=yaw_int,
+                    route_s=s_new, command=jnp.stack([v_cmd, omega_cmd]), control_state=ctrl_state,
                     ground_speed_avg=ground_avg)
         m = dict(state.metrics)
         m["distance"] = dist

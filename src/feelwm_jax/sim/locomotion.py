@@ -1,8 +1,10 @@
 """A non-learned trot for the ANYmal-C-class quadruped (``envs/robots/anymal.xml``), in JAX: leg kinematics, a
-trot clock, Raibert touchdown targets, swing arcs, body levelling, analytic IK and gravity feed-forward for the
-position servos (../shared/reference/LEGGED.md, "A non-learned velocity tracker").
+trot clock, Raibert touchdown targets, swing arcs, analytic IK and gravity feed-forward for the position servos
+(../shared/reference/LEGGED.md, "A non-learned velocity tracker"), the command slewed and its turn rate capped
+(``slew_command``, ``TrotConfig.max_lateral_accel``).
 
-``track_in_mujoco`` runs the tracker on one C MuJoCo world (no MJX) for measurements and tests.
+``track_in_mujoco`` runs the tracker on one C MuJoCo world (no MJX) for measurements and tests; the legged env
+(``sim.bodies.LeggedBody``) runs it every physics step.
 
 Frames: the trunk frame (x forward, y left, z up); the *horizontal* frame shares the trunk's origin and yaw but
 not its roll and pitch. Leg joints per leg (HAA, HFE, KFE): HAA about +x, HFE and KFE about +y (the model's
@@ -83,23 +85,45 @@ def leg_ik(p: jax.Array) -> jax.Array:
 class TrotConfig:
     period_s: float = 0.5  # one gait cycle (LEGGED.md: 0.5-0.6 s)
     duty: float = 0.6  # stance share of a cycle
-    swing_height_m: float = 0.08  # foot clearance at mid-swing
+    swing_height_m: float = 0.12  # foot clearance at mid-swing (0.08 tripped on the forest's roots: 2.1 falls/min)
     stand_height_m: float = 0.529  # foot centres below the trunk origin in the horizontal frame (the keyframe)
     raibert_gain: float = 0.05  # s: touchdown shift per m/s of velocity error
     step_limit_m: float = 0.15  # clip of the Raibert shift
-    velocity_gain: float = 1.5  # stride boost per unit of velocity shortfall (cmd - measured), per axis
+    velocity_gain: float = 1.0  # stride boost per unit of velocity shortfall (cmd - measured), per axis
+    stride_scale: float = 1.2  # feed-forward: the stride asks for this times the command (the feet slip back)
     yaw_gain: float = 1.0  # the same for the yaw rate
-    # Attitude feedback (m of stance-leg length per rad of roll / pitch, and per rad/s): off by default. Measured
-    # on flat ground (C MuJoCo, 10 s): kp 0.6 / kd 0.05 cut the worst trunk tilt 22 -> 15 deg at 0.5 m/s but the
-    # forward speed fell 0.41 -> 0.32 m/s and a turning walk drifted further; kept for rough terrain.
+    # Attitude feedback (m of stance-leg length per rad of roll / pitch, and per rad/s): off. Measured: on flat
+    # ground (C MuJoCo) kp 0.6 / kd 0.05 slowed the walk 0.41 -> 0.32 m/s; on the MJX slopes kp 0.3-1.2 made the
+    # robot fall on flat ground and at 10 deg, where it stood without.
     attitude_kp: float = 0.0
     attitude_kd: float = 0.0
+    # Which of the trunk's measured tilts the foot targets take out. Levelled (True), the targets are placed in the
+    # horizontal frame about that axis and the trunk is held level over its feet; not levelled, they follow the
+    # trunk, which then stays parallel to the plane of its feet. Measured (benchmarks/README.md, locomotion):
+    # levelling both let the trunk sway 22-36 deg at the trot's worst moment and tipped it over on 10 deg slopes
+    # (fixed-depth targets cannot all reach a sloped ground); levelling neither keeps it within 10 deg.
+    level_roll: bool = False
+    level_pitch: bool = False
+    # The turn rate is capped so that the centripetal acceleration |vx * yaw rate| stays below this (m/s^2): fast
+    # turns at speed (0.75 m/s at 0.7 rad/s, 0.5 m/s^2) tip the trot over outward. inf: no cap.
+    max_lateral_accel: float = 0.35
+    # The command is slewed at most this fast (m/s^2 for vx and vy, rad/s^2 for the yaw rate; ``slew_command``):
+    # the falls left on flat ground came 1-1.7 s after a jump from a slow command to 0.8 m/s turning right.
+    max_accel: float = 1.0
+    max_yaw_accel: float = 2.0
     kp: float = 150.0  # the servos' gain (anymal.xml), for the feed-forward offset
     gravity: float = 9.81
     mass_kg: float = TRUNK_MASS_TOTAL
 
 
 PHASE_OFFSET = np.array([0.0, 0.5, 0.5, 0.0])  # LF + RH, then RF + LH
+
+
+def slew_command(cfg: TrotConfig, previous, cmd, dt):
+    """The command (vx, vy, yaw rate) the trot tracks: ``cmd`` approached from ``previous`` at no more than
+    ``max_accel`` / ``max_yaw_accel`` over ``dt`` seconds (the caller keeps it as state)."""
+    step = jnp.asarray([cfg.max_accel, cfg.max_accel, cfg.max_yaw_accel]) * dt
+    return previous + jnp.clip(jnp.asarray(cmd) - previous, -step, step)
 
 
 def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
@@ -114,8 +138,10 @@ def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
     stance = phase < cfg.duty
     nominal = jnp.asarray(foot_positions(jnp.asarray(STAND_Q)))[:, :2]  # [4, 2] in the horizontal frame
     # The stride follows the command plus a proportional share of its shortfall (the feet slip and the servos lag).
-    vx = cmd[0] + cfg.velocity_gain * (cmd[0] - v_h[0])
-    vy = cmd[1] + cfg.velocity_gain * (cmd[1] - v_h[1])
+    cap = cfg.max_lateral_accel / jnp.maximum(jnp.abs(cmd[0]), 1e-3)
+    cmd = cmd.at[2].set(jnp.clip(cmd[2], -cap, cap))
+    vx = cfg.stride_scale * cmd[0] + cfg.velocity_gain * (cmd[0] - v_h[0])
+    vy = cfg.stride_scale * cmd[1] + cfg.velocity_gain * (cmd[1] - v_h[1])
     wz = cmd[2] + cfg.yaw_gain * (cmd[2] - w_h[2])
     u_cmd = jnp.stack([vx - wz * nominal[:, 1], vy + wz * nominal[:, 0]], -1)  # hip velocities
     u_meas = jnp.stack([v_h[0] - w_h[2] * nominal[:, 1], v_h[1] + w_h[2] * nominal[:, 0]], -1)
@@ -134,7 +160,8 @@ def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
                 + cfg.attitude_kd * (w_h[0] * nominal[:, 1] - w_h[1] * nominal[:, 0]))
     z = -cfg.stand_height_m + jnp.where(stance, tilt_fix,
                                         cfg.swing_height_m * jnp.sin(jnp.pi * jnp.clip(s_sw, 0, 1)))
-    target_b = jnp.einsum("ji,lj->li", tilt, jnp.concatenate([xy, z[:, None]], -1))  # levelled: R_tilt^T p
+    level = _ry(pitch if cfg.level_pitch else 0.0 * pitch) @ _rx(roll if cfg.level_roll else 0.0 * roll)
+    target_b = jnp.einsum("ji,lj->li", level, jnp.concatenate([xy, z[:, None]], -1))  # levelled: R_level^T p
     q = leg_ik(target_b)
     # Gravity feed-forward: the stance feet share the weight; tau = -J^T F per leg, as a servo target offset.
     n = jnp.maximum(jnp.sum(stance), 1)
@@ -168,6 +195,7 @@ def track_in_mujoco(model, commands, seconds: float, cfg: TrotConfig | None = No
 
     cfg = cfg or TrotConfig()
     control = control or jax.jit(lambda t, q, v, w, c: trot_control(cfg, t, q, v, w, c))
+    slewed = np.zeros(3, np.float32)
     d = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d, 0)
     mujoco.mj_forward(model, d)
@@ -178,8 +206,9 @@ def track_in_mujoco(model, commands, seconds: float, cfg: TrotConfig | None = No
     for k in range(int(round(seconds / control_dt))):
         t = k * control_dt
         cmd = np.asarray(commands(t), np.float32)
+        slewed = np.asarray(slew_command(cfg, slewed, cmd, control_dt), np.float32)
         ctrl, _ = control(t, jnp.asarray(d.qpos[3:7]), jnp.asarray(d.sensordata[adr["imu_vel"]:adr["imu_vel"] + 3]),
-                          jnp.asarray(d.sensordata[adr["imu_gyro"]:adr["imu_gyro"] + 3]), jnp.asarray(cmd))
+                          jnp.asarray(d.sensordata[adr["imu_gyro"]:adr["imu_gyro"] + 3]), jnp.asarray(slewed))
         d.ctrl[:] = np.asarray(ctrl)
         for _ in range(substeps):
             mujoco.mj_step(model, d)
