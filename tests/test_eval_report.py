@@ -190,6 +190,17 @@ def test_report_table_rows_and_bold_best(report, results):
     assert "(paired_forest.mp4)" in md and "paired_park" not in md
 
 
+def test_legged_results_get_a_fall_column(results):
+    import copy
+
+    legged = copy.deepcopy(results[0])
+    for a in legged.aggregate.values():
+        a["fall"] = {"mean": 0.5, "low": 0.1, "high": 0.9, "n": 2, "method": "wilson"}
+    header = format_table(legged).splitlines()[0]
+    assert "| Rollover % | Fall % | Collision % |" in header and "Fall" not in format_table(results[0])
+    assert all(r[6] == "50.0" for r in _rows(format_table(legged)).values())
+
+
 def test_comparison_paragraph_follows_the_numbers(report):
     out, _ = report
     text = (out / "report.md").read_text().split("## How the models compare")[1]

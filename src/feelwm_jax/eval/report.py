@@ -84,10 +84,13 @@ def _pct(a) -> str:
 
 
 def format_table(result) -> str:
-    """One route's Markdown table in the style of the paper's Table 2; the best SR is bold."""
-    cols = ["Method", "SR % [95 % CI]", "Progress %", "Closest to goal (m)", "Roughness (m/s²)",
-            "Yaw vib. (rad/s)", "Rollover %", "Collision %", "Stall %", "Time to goal (s)", "n"]
+    """One route's Markdown table in the style of the paper's Table 2; the best SR is bold. A Fall column is
+    added when the episodes' robot has that failure kind (the legged robot)."""
     aggs = {n: result.aggregate.get(n, {}) for n in _names(result)}
+    fall = any("fall" in a for a in aggs.values())
+    kinds = ["rollover", *(["fall"] if fall else []), "collision", "stall"]
+    cols = ["Method", "SR % [95 % CI]", "Progress %", "Closest to goal (m)", "Roughness (m/s²)",
+            "Yaw vib. (rad/s)", *(f"{k.capitalize()} %" for k in kinds), "Time to goal (s)", "n"]
     srs = [a["success"]["mean"] for a in aggs.values() if "success" in a and _finite(a["success"]["mean"])]
     best = max(srs) if srs else None
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] + ["---:"] * (len(cols) - 1)) + "|"]
@@ -99,8 +102,7 @@ def format_table(result) -> str:
         ttg = a.get("time_to_goal")
         ttg = f"{_pm(ttg, 1)} (n={ttg['n']})" if ttg and ttg.get("n") and _finite(ttg.get("mean")) else "-"
         row = [name, sr, _pm(a.get("progress"), 1), _pm(a.get("closest_to_goal")), _pm(a.get("roughness")),
-               _pm(a.get("yaw_vibration")), _pct(a.get("rollover")), _pct(a.get("collision")),
-               _pct(a.get("stall")), ttg, str(a.get("n", 0))]
+               _pm(a.get("yaw_vibration")), *(_pct(a.get(k)) for k in kinds), ttg, str(a.get("n", 0))]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
