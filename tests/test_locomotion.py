@@ -46,10 +46,13 @@ def test_trot_in_place_forward_and_turning(world):
     # roll, see TrotConfig.level_pitch), so up > 0.97 (14 deg); a fall is > 60.
     pos, yaw, up = _drive(world, (0.5, 0.0, 0.0), 10.0)
     assert up > 0.97 and pos[-1, 0] > 3.0  # walks forward (measured: 3.3 m in 10 s, 0.37 m/s for 0.5 asked)
+    pos, _, _ = _drive(world, (0.5, 0.0, 0.0), 16.0)
+    at_5m = int(np.argmax(pos[:, 0] > 5.0))
+    assert pos[at_5m, 0] > 5.0 and np.abs(pos[:at_5m + 1, 1]).max() < 0.3  # 5 m straight (measured: 0.13 m off)
     _, yaw, up = _drive(world, (0.0, 0.0, 0.8), 8.0)
-    assert up > 0.97 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 4.8 rad in 8 s)
+    assert up > 0.97 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 5.8 rad in 8 s)
     _, yaw, up = _drive(world, (0.3, 0.0, -0.5), 8.0)
-    assert up > 0.97 and yaw[-1] < -2.0  # and a negative one right (-2.8 rad)
+    assert up > 0.97 and yaw[-1] < -2.0  # and a negative one right (-3.6 rad)
 
 
 def test_tracking_error_of_a_known_run():

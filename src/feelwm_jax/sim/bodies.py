@@ -25,9 +25,9 @@ from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim import locomotion as lo
 
 
-def _rest_on_ground(env, x, y, yaw, offsets, clearance):
+def _rest_on_ground(env, x, y, yaw, offsets, height):
     """(z, roll, pitch) of a base resting with its contact points (``offsets`` [4, 2]: FL, FR, RL, RR in the
-    body frame) on the terrain: the plane of their ground heights, ``clearance`` above the highest."""
+    body frame) on the terrain: the plane of their ground heights, the base ``height`` above the highest."""
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     px = x + c * offsets[:, 0] - s * offsets[:, 1]
     py = y + s * offsets[:, 0] + c * offsets[:, 1]
@@ -36,7 +36,7 @@ def _rest_on_ground(env, x, y, yaw, offsets, clearance):
     left, right = 0.5 * (h[0] + h[2]), 0.5 * (h[1] + h[3])
     pitch = jnp.arctan2(rear - front, offsets[0, 0] - offsets[2, 0])
     roll = jnp.arctan2(left - right, offsets[0, 1] - offsets[1, 1])
-    return jnp.max(h) + clearance, roll, pitch
+    return jnp.max(h) + height, roll, pitch
 
 
 def _ground_speed(quat, vel_body):
@@ -59,8 +59,8 @@ class WheeledBody:
         self.hold_ctrl = np.full(4, 3.0, np.float32)  # fixed actuator targets for raw-physics benchmarks: rad/s
 
     def resting_qpos(self, x, y, yaw):
-        z, roll, pitch = _rest_on_ground(self.env, x, y, yaw, self.contact_offsets,
-                                         self.control_cfg.wheel_radius + 0.01)
+        z, roll, pitch = _rest_on_ground(self.env, x, y, yaw, self.contact_offsets, self.control_cfg.wheel_radius)
+        z = z + 0.01  # dropped from 1 cm
         quat = geo.quat_from_rpy(jnp.stack([roll, pitch, yaw]), jnp)
         return jnp.concatenate([jnp.stack([x, y, z]), quat, jnp.zeros(self.env.mj_model.nq - 7)])
 
@@ -107,7 +107,8 @@ class LeggedBody:
     def resting_qpos(self, x, y, yaw):
         """Standing on the terrain at (x, y, yaw): the keyframe's joints, the trunk tilted to the feet's ground
         and dropped from 1 cm above the highest foot's ground."""
-        z, roll, pitch = _rest_on_ground(self.env, x, y, yaw, self.contact_offsets, self._foot_drop + 0.01)
+        z, roll, pitch = _rest_on_ground(self.env, x, y, yaw, self.contact_offsets, self._foot_drop)
+        z = z + 0.01  # dropped from 1 cm
         quat = geo.quat_from_rpy(jnp.stack([roll, pitch, yaw]), jnp)
         return jnp.concatenate([jnp.stack([x, y, z]), quat, self._stand])
 
@@ -128,17 +129,20 @@ class LeggedBody:
                                 geo.rpy_from_quat(quat, jnp), *joints, contact, feet, _ground_speed(quat, vel)])
 
     def init_control_state(self):
-        return jnp.zeros(3, jnp.float32)  # the slewed (vx, vy, yaw rate) the trot tracks
+        return jnp.zeros(lo.FILTER_STATE, jnp.float32)  # the command filter's (locomotion.filter_command)
 
     def control(self, data, window, t, v, omega, ctrl_state, dt):
-        """Servo targets of the trot tracking (v, 0, omega), slewed (``locomotion.slew_command``; the state),
-        at episode time ``t`` (the trot clock), from the IMU's orientation, velocity and rates."""
+        """Servo targets of the trot tracking (v, 0, omega) through its command filter
+        (``locomotion.filter_command``: slewed, the yaw rate's error integrated; its state is ``ctrl_state``), at
+        episode time ``t`` (the trot clock), from the IMU's orientation, velocity and rates."""
         del window
         sd, ids = data.sensordata, self.ids
-        cmd = lo.slew_command(self.trot, ctrl_state, jnp.stack([v, jnp.zeros_like(v), omega]), dt)
+        gyro = sd[ids["imu_gyro"]:ids["imu_gyro"] + 3]
+        cmd, ctrl_state = lo.filter_command(self.trot, ctrl_state, jnp.stack([v, jnp.zeros_like(v), omega]),
+                                            gyro[2], dt)
         ctrl, _ = lo.trot_control(self.trot, t, sd[ids["base_quat"]:ids["base_quat"] + 4],
-                                  sd[ids["imu_vel"]:ids["imu_vel"] + 3], sd[ids["imu_gyro"]:ids["imu_gyro"] + 3], cmd)
-        return ctrl, cmd.astype(ctrl_state.dtype)
+                                  sd[ids["imu_vel"]:ids["imu_vel"] + 3], gyro, cmd)
+        return ctrl, ctrl_state.astype(jnp.float32)
 
     def extra_failures(self, data) -> dict:
         """``fall``: the trunk origin less than ``fall_height`` above the ground below it (standing: 0.54 m)."""

@@ -1,7 +1,7 @@
 """A non-learned trot for the ANYmal-C-class quadruped (``envs/robots/anymal.xml``), in JAX: leg kinematics, a
 trot clock, Raibert touchdown targets, swing arcs, analytic IK and gravity feed-forward for the position servos
-(../shared/reference/LEGGED.md, "A non-learned velocity tracker"), the command slewed and its turn rate capped
-(``slew_command``, ``TrotConfig.max_lateral_accel``).
+(../shared/reference/LEGGED.md, "A non-learned velocity tracker"), the command slewed, its yaw rate closed
+around the gyro with an integral (``filter_command``) and capped (``TrotConfig.max_lateral_accel``).
 
 ``track_in_mujoco`` runs the tracker on one C MuJoCo world (no MJX) for measurements and tests; the legged env
 (``sim.bodies.LeggedBody``) runs it every physics step.
@@ -107,10 +107,14 @@ class TrotConfig:
     # The turn rate is capped so that the centripetal acceleration |vx * yaw rate| stays below this (m/s^2): fast
     # turns at speed (0.75 m/s at 0.7 rad/s, 0.5 m/s^2) tip the trot over outward. inf: no cap.
     max_lateral_accel: float = 0.35
-    # The command is slewed at most this fast (m/s^2 for vx and vy, rad/s^2 for the yaw rate; ``slew_command``):
+    # The command is slewed at most this fast (m/s^2 for vx and vy, rad/s^2 for the yaw rate; ``filter_command``):
     # the falls left on flat ground came 1-1.7 s after a jump from a slow command to 0.8 m/s turning right.
     max_accel: float = 1.0
     max_yaw_accel: float = 2.0
+    # Integral of the yaw-rate error (the heading error, rad) fed back on the yaw rate: without it a straight
+    # walk's heading drifted (0.40 m sideways after 5 m).
+    yaw_ki: float = 1.0
+    yaw_integral_max: float = 0.2  # rad (0.5 fell once in the 10 random minutes, 0.2 not)
     kp: float = 150.0  # the servos' gain (anymal.xml), for the feed-forward offset
     gravity: float = 9.81
     mass_kg: float = TRUNK_MASS_TOTAL
@@ -119,11 +123,20 @@ class TrotConfig:
 PHASE_OFFSET = np.array([0.0, 0.5, 0.5, 0.0])  # LF + RH, then RF + LH
 
 
-def slew_command(cfg: TrotConfig, previous, cmd, dt):
-    """The command (vx, vy, yaw rate) the trot tracks: ``cmd`` approached from ``previous`` at no more than
-    ``max_accel`` / ``max_yaw_accel`` over ``dt`` seconds (the caller keeps it as state)."""
+FILTER_STATE = 4  # the slewed (vx, vy, yaw rate) and the yaw-rate error's integral
+
+
+def filter_command(cfg: TrotConfig, state, cmd, yaw_rate, dt):
+    """(the command the trot tracks, the new state [FILTER_STATE]) for the asked ``cmd`` (vx, vy, yaw rate): ``cmd``
+    approached from the state's at no more than ``max_accel`` / ``max_yaw_accel`` over ``dt`` seconds, and the
+    integral of its yaw-rate error against the measured ``yaw_rate`` (clipped) added back times ``yaw_ki``. The
+    caller keeps the state (zeros at the start)."""
+    previous, integral = state[:3], state[3]
     step = jnp.asarray([cfg.max_accel, cfg.max_accel, cfg.max_yaw_accel]) * dt
-    return previous + jnp.clip(jnp.asarray(cmd) - previous, -step, step)
+    slewed = previous + jnp.clip(jnp.asarray(cmd) - previous, -step, step)
+    integral = jnp.clip(integral + (slewed[2] - yaw_rate) * dt, -cfg.yaw_integral_max, cfg.yaw_integral_max)
+    tracked = slewed.at[2].add(cfg.yaw_ki * integral)
+    return tracked, jnp.concatenate([slewed, integral[None]])
 
 
 def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
@@ -195,7 +208,7 @@ def track_in_mujoco(model, commands, seconds: float, cfg: TrotConfig | None = No
 
     cfg = cfg or TrotConfig()
     control = control or jax.jit(lambda t, q, v, w, c: trot_control(cfg, t, q, v, w, c))
-    slewed = np.zeros(3, np.float32)
+    state = jnp.zeros(FILTER_STATE, jnp.float32)
     d = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d, 0)
     mujoco.mj_forward(model, d)
@@ -206,9 +219,10 @@ def track_in_mujoco(model, commands, seconds: float, cfg: TrotConfig | None = No
     for k in range(int(round(seconds / control_dt))):
         t = k * control_dt
         cmd = np.asarray(commands(t), np.float32)
-        slewed = np.asarray(slew_command(cfg, slewed, cmd, control_dt), np.float32)
+        gyro = jnp.asarray(d.sensordata[adr["imu_gyro"]:adr["imu_gyro"] + 3])
+        tracked, state = filter_command(cfg, state, cmd, gyro[2], control_dt)
         ctrl, _ = control(t, jnp.asarray(d.qpos[3:7]), jnp.asarray(d.sensordata[adr["imu_vel"]:adr["imu_vel"] + 3]),
-                          jnp.asarray(d.sensordata[adr["imu_gyro"]:adr["imu_gyro"] + 3]), jnp.asarray(slewed))
+                          gyro, tracked)
         d.ctrl[:] = np.asarray(ctrl)
         for _ in range(substeps):
             mujoco.mj_step(model, d)
