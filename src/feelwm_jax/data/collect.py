@@ -123,7 +123,7 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
         raise RuntimeError(f"episode split is inconsistent: {a} steps but episode time {t_end:.3f} s")
     failed, ftime = steps["failed"][-1], steps["failure_time"][-1]
     # The env accumulates time in float32; a failure happens at a physics step, so snap it to that sample.
-    kinds = robot_schema(meta.get("robot", "husky")).failures
+    kinds = mcap_io.record_schema(meta).failures
     failures = [(k, round(round(float(ftime[i]) / sample_dt) * sample_dt, 9)) for i, k in enumerate(kinds)
                 if failed[i]]
     if failures:
@@ -184,8 +184,8 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[di
 
 def summarize(metas: dict[int, dict]) -> dict:
     """Episodes, end reasons, failure counts and the positive-sample rate over episodes' metadata."""
-    robots = {m.get("robot", "husky") for m in metas.values()} or {"husky"}
-    fails = {k: 0 for r in sorted(robots) for k in robot_schema(r).failures}
+    schemas = {mcap_io.record_schema(m).name for m in metas.values()} or {"husky"}
+    fails = {k: 0 for r in sorted(schemas) for k in robot_schema(r).failures}
     reasons: dict[str, int] = {}
     samples = positives = 0
     seconds = 0.0

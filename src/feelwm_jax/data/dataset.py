@@ -111,7 +111,8 @@ def _episode_arrays(path: Path, encoder, label_interval: float, window: int, min
     if set(missing) - set(channels):
         raise EpisodeError(path, None, None, f"metadata declares unknown missing channels "
                            f"{sorted(set(missing) - set(channels))}")
-    info = {"file": path.name, "robot": robot.name, "sha256": _sha256(path), "frames": nf,
+    info = {"file": path.name, "robot": rec.meta.get("robot", "husky"), "schema": robot.name,
+            "sha256": _sha256(path), "frames": nf,
             "samples": int(len(rec.sample_times)),
             "missing_channels": missing,
             "failures": [{"kind": k, "time": float(t)} for k, t in rec.failures], "end_reason": rec.end_reason,
@@ -224,11 +225,12 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
 
         # Channels any episode lacks (declared by the importer) are dropped from every episode, and so are
         # the targets that read them: the model config follows the manifest (``feelwm train``).
-        robots = sorted({e.info["robot"] for e in kept})
-        if len(robots) > 1:
-            raise DatasetError(f"the episodes in {episodes_dir} come from several robots ({', '.join(robots)}): "
-                               "one dataset holds one robot's channels")
-        robot = robot_schema(robots[0])
+        schemas = sorted({e.info["schema"] for e in kept})
+        if len(schemas) > 1:
+            raise DatasetError(f"the episodes in {episodes_dir} have the channels of several robots "
+                               f"({', '.join(schemas)}): one dataset holds one robot's channels")
+        robot = robot_schema(schemas[0])
+        platforms = sorted({e.info["robot"] for e in kept})
         channels = robot.proprio_channels
         missing = sorted({c for e in kept for c in e.info["missing_channels"]}, key=channels.index)
         present = [i for i, c in enumerate(channels) if c not in missing]
@@ -276,7 +278,8 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
             "encoder": {**encoder.spec.to_dict(), "name": encoder_name,
                         "weights": "encoder.npz" if fitted_here else encoder.spec.weights,
                         "fitted_on_this_dataset": fitted_here},
-            "robot": robot.name,
+            "robot": platforms[0] if len(platforms) == 1 else platforms,  # the episodes' platform(s)
+            "proprio_schema": robot.name,  # their channel layout (schema.ROBOTS)
             "proprio_channels": [channels[i] for i in present],
             "missing_channels": missing,
             "proprio_window": window,

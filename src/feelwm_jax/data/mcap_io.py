@@ -84,8 +84,10 @@ def _sample_topics(robot: str) -> tuple[str, ...]:
 
 
 def record_schema(meta: dict) -> RobotSchema:
-    """The robot schema an episode's metadata names (``robot``; episodes before the legged robot: husky)."""
-    return robot_schema(meta.get("robot", "husky"))
+    """The channel layout of an episode: the legged robot's when its metadata names ``robot`` anymal, else the
+    wheeled one, which every other platform's log is imported onto (``import_ros``, ``import_tartandrive``:
+    their ``robot`` is the platform's name, e.g. tartandrive_atv)."""
+    return robot_schema("anymal" if meta.get("robot") == "anymal" else "husky")
 
 # ------------------------------------------------------------------------------ ROS 2 message definitions
 # The standard definitions (comments dropped), concatenated as rosbag2 stores them in ros2msg schemas.
