@@ -28,11 +28,9 @@ import numpy as np
 
 from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
-from feelwm_jax.schema import robot_schema
+from feelwm_jax.schema import ROBOTS, robot_schema
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
 from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch, make_drive_chunk
-
-RECORDABLE_ROBOTS = ("husky", "anymal")  # robots whose episodes mcap_io writes and reads
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
@@ -217,8 +215,8 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
     """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
     a random route of the map: "all"); returns the summary dict."""
 
-    if robot not in RECORDABLE_ROBOTS:
-        raise CollectError(f"unknown robot {robot!r}; recordable: {', '.join(RECORDABLE_ROBOTS)}")
+    if robot not in ROBOTS:  # the robots whose episodes mcap_io writes and reads
+        raise CollectError(f"unknown robot {robot!r}; recordable: {', '.join(ROBOTS)}")
     if log is None:
         log = _progress_printer()
     out = Path(out)

@@ -25,7 +25,7 @@ from feelwm_jax import encoders
 from feelwm_jax.data import features
 from feelwm_jax.data.mcap_io import EpisodeError, read_episode, record_schema
 from feelwm_jax.encoders import EncoderSpec, patch, prepare
-from feelwm_jax.schema import robot_schema
+from feelwm_jax.schema import ROBOTS, robot_schema
 
 SCHEMA_VERSION = 1
 ARRAYS = ("tokens", "proprio", "window_valid", "targets", "targets_valid", "labels", "poses", "frame_times")
@@ -184,7 +184,7 @@ def build_dataset(episodes_dir, out, encoder_name: str, weights=None, *, label_i
         raise DatasetError(f"no *.mcap episodes in {episodes_dir}")
     if out.exists():
         raise DatasetError(f"{out} already exists; choose another --out or remove it")
-    known_targets = sorted({t for r in ("husky", "anymal") for t in robot_schema(r).targets})
+    known_targets = sorted({t for r in ROBOTS.values() for t in r.targets})
     if hazard is not None and hazard[0] not in known_targets:
         raise DatasetError(f"hazard target {hazard[0]!r} is not one of {', '.join(known_targets)}")
 

@@ -173,7 +173,8 @@ def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
                 + cfg.attitude_kd * (w_h[0] * nominal[:, 1] - w_h[1] * nominal[:, 0]))
     z = -cfg.stand_height_m + jnp.where(stance, tilt_fix,
                                         cfg.swing_height_m * jnp.sin(jnp.pi * jnp.clip(s_sw, 0, 1)))
-    level = _ry(pitch if cfg.level_pitch else 0.0 * pitch) @ _rx(roll if cfg.level_roll else 0.0 * roll)
+    flat = jnp.zeros_like(roll)
+    level = _ry(pitch if cfg.level_pitch else flat) @ _rx(roll if cfg.level_roll else flat)
     target_b = jnp.einsum("ji,lj->li", level, jnp.concatenate([xy, z[:, None]], -1))  # levelled: R_level^T p
     q = leg_ik(target_b)
     # Gravity feed-forward: the stance feet share the weight; tau = -J^T F per leg, as a servo target offset.
