@@ -43,8 +43,15 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--train-steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="ModelConfig overrides for every variant, as in `feelwm train --model` (e.g. depth=2)")
     p.add_argument("--smooth", nargs="+", default=["park"], help="the smooth route set")
     p.add_argument("--rough", nargs="+", default=["forest"], help="the rough route set")
+    p.add_argument("--controllers", nargs="*", default=["reference", "straight"],
+                   choices=["reference", "straight", "oracle"],
+                   help="model-free methods run alongside (the true-view oracle renders every candidate: it "
+                        "costs more than the three models together here)")
+    p.add_argument("--lambda0", action="store_true", help="also run Feel-WM at lambda_fail = 0")
     add_protocol_args(p, candidates=64, iterations=2, episodes=20)  # --episodes: paired, per method and route
     args = p.parse_args(argv)
     if min(args.collect_episodes, args.train_steps, args.episodes) < 1:
@@ -64,9 +71,9 @@ def main(argv=None) -> int:
         options = encoders.options_for(get_preset(args.preset).model) if args.encoder.startswith("patch_") else {}
         build_dataset(out / "episodes", out / "ds", args.encoder, encoder_options=options)
     runs = pipeline.train_variants(out / "ds", out / "models", args.preset, args.train_steps, args.batch_size,
-                                   args.seed)
+                                   args.seed, model_overrides=tuple(args.model))
     models = pipeline.load_variants(runs)
-    methods, params = pipeline.compared_methods(models)
+    methods, params = pipeline.compared_methods(models, tuple(args.controllers), args.lambda0)
     encoder, stats = pipeline.shared_encoder(models, robot="anymal")
     pcfg = pipeline.planner_for(models["full"].model_cfg, args.candidates, args.iterations)
     summaries = {v: json.loads((r / "summary.json").read_text()) for v, r in runs.items()}
@@ -75,7 +82,8 @@ def main(argv=None) -> int:
              f"data: {collected['episodes']} episodes of up to {args.seconds:g} s on every route "
              f"({json.dumps(collected['end_reasons'])}; failures {json.dumps(collected['failures'])})",
              f"route sets: smooth {', '.join(args.smooth)}; rough {', '.join(args.rough)}",
-             f"models: preset {args.preset}, {args.train_steps} steps each; held-out loss: "
+             f"models: preset {args.preset}{' ' + ' '.join(args.model) if args.model else ''}, "
+             f"{args.train_steps} steps each, batch {args.batch_size}; held-out loss: "
              + "; ".join(f"{v} {s['final_loss']:.3f}" for v, s in summaries.items()),
              f"planner: {args.candidates} candidates x {args.iterations} CEM iterations, replanning every "
              f"{args.replan_every} control steps"]

@@ -91,8 +91,15 @@ def check_run_config(run, want: Config) -> None:
                            "move it away or choose another runs folder:\n  " + "\n  ".join(diff))
 
 
-def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
-    """(methods, params) in the table's order, from loaded models keyed by variant."""
+def compared_methods(models: dict[str, LoadedModel], controllers=tuple(c.kind for c in CONTROLLERS),
+                     lambda0: bool = True):
+    """(methods, params) in the table's order, from loaded models keyed by variant: each variant, Feel-WM at
+    lambda_fail = 0 when ``lambda0`` (the risk-term ablation), then the model-free ``controllers`` (kinds of
+    CONTROLLERS)."""
+    by_kind = {c.kind: c for c in CONTROLLERS}
+    unknown = [k for k in controllers if k not in by_kind]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; valid: {', '.join(by_kind)}")
     methods, params = [], []
     names = {"visual": "Visual-only WM", "noprop": "Feel-WM w/o prop.", "full": "Feel-WM"}
     for v in VARIANT_ORDER:
@@ -100,12 +107,11 @@ def compared_methods(models: dict[str, LoadedModel], controllers: bool = True):
             m = models[v]
             methods.append(Method(names[v], "model", m.model_cfg, 1.0))
             params.append(m.params)
-    if "full" in models:
+    if lambda0 and "full" in models:
         methods.append(Method("Feel-WM (lambda_fail=0)", "model", models["full"].model_cfg, 0.0))
         params.append(models["full"].params)
-    if controllers:
-        methods += list(CONTROLLERS)
-        params += [None] * len(CONTROLLERS)
+    methods += [by_kind[k] for k in controllers]
+    params += [None] * len(controllers)
     return methods, tuple(params)
 
 
