@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     p.add_argument("--smooth", nargs="+", default=["park"], help="the smooth route set")
     p.add_argument("--rough", nargs="+", default=["forest"], help="the rough route set")
     p.add_argument("--controllers", nargs="*", default=["reference", "straight"],
-                   choices=["reference", "straight", "oracle"],
+                   choices=list(pipeline.CONTROLLER_BY_KIND),
                    help="model-free methods run alongside (the true-view oracle renders every candidate: it "
                         "costs more than the three models together here)")
     p.add_argument("--lambda0", action="store_true", help="also run Feel-WM at lambda_fail = 0")

@@ -26,11 +26,12 @@ from feelwm_jax.eval.goals import GOAL_SPACING_M
 from feelwm_jax.eval.models import load_model
 from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_queries
 from feelwm_jax.eval.physical import evaluate_physical
-from feelwm_jax.eval.pipeline import CONTROLLERS, evaluate_routes, planner_for, shared_encoder
+from feelwm_jax.eval.pipeline import CONTROLLER_BY_KIND, evaluate_routes, planner_for, shared_encoder
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
 from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import load_route, section
+from feelwm_jax.sim.world import ROBOTS
 
 
 def cmd_eval_closed_loop(args) -> int:
@@ -58,9 +59,8 @@ def cmd_eval_closed_loop(args) -> int:
             name = f"{label} ({m.model_cfg.variant})" + (f" lambda={lam:g}" if m.model_cfg.physical_heads else "")
             methods.append(Method(name, "model", m.model_cfg, float(lam)))
             params.append(m.params)
-    by_name = {c.kind: c for c in CONTROLLERS}
     for kind in args.controllers:
-        methods.append(by_name[kind])
+        methods.append(CONTROLLER_BY_KIND[kind])
         params.append(None)
     loop = LoopConfig(replan_every=args.replan_every, goal_radius=args.goal_radius)
     if models:
@@ -277,12 +277,11 @@ def _register_eval(add) -> None:
     c.add_argument("--dataset", default=None, help="the dataset the checkpoints were trained on (default: the one "
                    "recorded in the checkpoint)")
     c.add_argument("--route", nargs="+", default=["forest"], help="park, forest, hill")
-    c.add_argument("--robot", choices=["husky", "anymal"], default="husky",
+    c.add_argument("--robot", choices=ROBOTS, default="husky",
                    help="the simulated robot: husky (wheeled) or anymal (legged); checkpoints must be trained on it")
     c.add_argument("--lambda-fail", type=float, nargs="+", default=[1.0], help="risk weight(s) of the score")
     _risk_floor_arg(c)
-    c.add_argument("--controllers", nargs="*", default=["reference", "straight", "oracle"],
-                   choices=["reference", "straight", "oracle"],
+    c.add_argument("--controllers", nargs="*", default=list(CONTROLLER_BY_KIND), choices=list(CONTROLLER_BY_KIND),
                    help="model-free methods to run alongside (none: --controllers)")
     c.add_argument("--out", required=True, help="report folder (report.md, metrics.json, figures, video)")
     add_protocol_args(c, candidates=64, iterations=2, episodes=10)

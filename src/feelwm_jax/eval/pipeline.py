@@ -41,6 +41,7 @@ from feelwm_jax.sim.world import build_world
 VARIANT_ORDER = ("visual", "noprop", "full")
 CONTROLLERS = (Method("Reference follower", "reference"), Method("Straight to goal", "straight"),
                Method("True-view oracle", "oracle"))
+CONTROLLER_BY_KIND = {c.kind: c for c in CONTROLLERS}  # what --controllers names
 
 
 def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
@@ -91,15 +92,14 @@ def check_run_config(run, want: Config) -> None:
                            "move it away or choose another runs folder:\n  " + "\n  ".join(diff))
 
 
-def compared_methods(models: dict[str, LoadedModel], controllers=tuple(c.kind for c in CONTROLLERS),
+def compared_methods(models: dict[str, LoadedModel], controllers=tuple(CONTROLLER_BY_KIND),
                      lambda0: bool = True):
     """(methods, params) in the table's order, from loaded models keyed by variant: each variant, Feel-WM at
     lambda_fail = 0 when ``lambda0`` (the risk-term ablation), then the model-free ``controllers`` (kinds of
     CONTROLLERS)."""
-    by_kind = {c.kind: c for c in CONTROLLERS}
-    unknown = [k for k in controllers if k not in by_kind]
+    unknown = [k for k in controllers if k not in CONTROLLER_BY_KIND]
     if unknown:
-        raise ValueError(f"unknown controllers {unknown}; valid: {', '.join(by_kind)}")
+        raise ValueError(f"unknown controllers {unknown}; valid: {', '.join(CONTROLLER_BY_KIND)}")
     methods, params = [], []
     names = {"visual": "Visual-only WM", "noprop": "Feel-WM w/o prop.", "full": "Feel-WM"}
     for v in VARIANT_ORDER:
@@ -110,7 +110,7 @@ def compared_methods(models: dict[str, LoadedModel], controllers=tuple(c.kind fo
     if lambda0 and "full" in models:
         methods.append(Method("Feel-WM (lambda_fail=0)", "model", models["full"].model_cfg, 0.0))
         params.append(models["full"].params)
-    methods += [by_kind[k] for k in controllers]
+    methods += [CONTROLLER_BY_KIND[k] for k in controllers]
     params += [None] * len(controllers)
     return methods, tuple(params)
 
