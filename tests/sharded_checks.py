@@ -1,8 +1,12 @@
-"""Run in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4 (tests/test_parallel.py):
-sharded vs one-device results on this CPU, printed as one JSON line. Not collected by pytest."""
+"""Run in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4 (``run_checks``, used by
+tests/test_parallel.py and tests/test_parallel_loop.py): sharded vs one-device results on this CPU, printed
+as one JSON line. Not collected by pytest."""
 
 import dataclasses
 import json
+import os
+import socket
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -15,6 +19,23 @@ import numpy as np
 # each in tests/test_parallel.py.
 DISTRIBUTED_TRAIN = ["train", "--synthetic", "--preset", "tiny", "--steps", "2", "--batch-size", "8", "--distributed",
                      "--eval-batches", "1"]
+
+
+def run_checks(name: str, devices: int = 4, timeout: int = 900, **env_vars) -> dict:
+    """Run check ``name`` of this file in a subprocess with ``devices`` forced host devices; its JSON result."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **env_vars)
+    proc = subprocess.run([sys.executable, str(Path(__file__)), name], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    tail = f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0 and lines, f"sharded checks {name} failed:\n{tail}"
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def max_diff(a, b) -> float:

@@ -1,42 +1,24 @@
-"""Sharding over devices (jax.sharding), on 4 host devices forced in a subprocess (the device count is
-fixed when JAX starts): the data-parallel train step matches the one-device step on the same global batch,
+"""Data-parallel training over devices (jax.sharding), on 4 host devices forced in a subprocess (the device
+count is fixed when JAX starts): the sharded train step matches the one-device step on the same global batch,
 compiles once, keeps the state replicated, refuses an indivisible batch, and its checkpoints load on one
 device; ``feelwm train`` refuses bad device counts, and with ``--distributed`` trains in one process and in
-two real processes alike. The compiled closed loop with its worlds split over the devices drives the same
-trajectories as on one device, in one program."""
+two real processes alike. The sharded closed loop: tests/test_parallel_loop.py (its own file, so that the two
+subprocess setups can run on different pytest workers)."""
 
 import json
 import os
-import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-HERE = Path(__file__).parent
-
-
-def run_checks(name: str, devices: int = 4, timeout: int = 900, **env_vars) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **env_vars)
-    proc = subprocess.run([sys.executable, str(HERE / "sharded_checks.py"), name], capture_output=True, text=True,
-                          env=env, timeout=timeout)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    tail = f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    assert proc.returncode == 0 and lines, f"sharded checks {name} failed:\n{tail}"
-    return json.loads(lines[-1][len("RESULT "):])
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from sharded_checks import DISTRIBUTED_TRAIN, free_port, run_checks
 
 
 @pytest.fixture(scope="module")
 def train_result():
     """One process with the coordinator variables set (a 1-process distributed run) and 4 devices."""
-    return run_checks("train", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{_free_port()}", JAX_NUM_PROCESSES="1",
+    return run_checks("train", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{free_port()}", JAX_NUM_PROCESSES="1",
                       JAX_PROCESS_ID="0")
 
 
@@ -72,36 +54,6 @@ def test_train_cli_refuses_bad_device_counts(train_result):
     assert train_result["cli_too_many_rc"] == 2  # 5 devices of 4
 
 
-@pytest.fixture(scope="module")
-def loop_result():
-    return run_checks("loop")
-
-
-def test_sharded_closed_loop_gives_the_same_trajectories(loop_result):
-    r = loop_result
-    assert r["devices"] == 4 and r["state_split"]
-    assert r["moved_m"] > 0.05  # the worlds drove: the comparison is not of standing robots
-    assert r["pose_max_diff"] < 1e-4 and r["action_max_diff"] < 1e-4
-    assert r["goal_index_equal"]
-    assert r["compiles"] == 1  # two chunks, one program
-
-
-def test_closed_loop_benchmark_reports_the_sharded_loop(loop_result):
-    row = loop_result["bench_row"]
-    assert loop_result["bench_devices"]["devices"] == 4
-    assert row["env_steps_per_s"] > 0 and set(row["shares"]) == {"physics", "rendering", "encoding", "planning",
-                                                                  "other"}
-    sharded = row["sharded"]
-    assert sharded["devices"] == 4 and sharded["env_steps_per_s"] > 0
-    assert sharded["scaling_efficiency"] == pytest.approx(sharded["speedup_vs_one_device"] / 4, abs=2e-3)
-    assert sharded["pose_max_abs_diff_vs_one_device"] < 1e-4
-
-
-def test_indivisible_world_count_is_refused(loop_result):
-    msg = loop_result["indivisible_error"]
-    assert msg is not None and "worlds 6 cannot be split evenly over 4 devices" in msg
-
-
 def test_distributed_flag_in_one_process(train_result):
     r = train_result["distributed"]
     assert r["rc"] == 0 and r["initialized"]
@@ -113,9 +65,7 @@ def test_distributed_flag_in_one_process(train_result):
 def test_two_processes_train_like_one(train_result, tmp_path):
     """Two real processes on this host (2 devices each, JAX's CPU collectives) run the same training as one
     process over 4 devices: same held-out loss, one writer of checkpoints and summary."""
-    from sharded_checks import DISTRIBUTED_TRAIN
-
-    port = _free_port()
+    port = free_port()
     procs = []
     for i in range(2):
         env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
