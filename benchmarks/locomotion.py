@@ -9,6 +9,11 @@ gait period, mean and RMS error against the command (``locomotion.tracking_error
 [0, 0.8] m/s and yaw rate in [-0.8, 0.8] rad/s, a new one every 2-4 s; a fall is the trunk's up-vector below
 0.5 (60 deg), after which the robot restarts from the keyframe. Targets (issue 16): RMS <= 0.1 m/s for vx in
 [0, 0.8], <= 0.15 rad/s for yaw rates in [-0.8, 0.8], no falls in 10 minutes.
+
+Standing: 5 s from the standing keyframe, (a) under the trot at a zero command (how the robot stands in every
+env: the trot steps on the spot) and (b) passive, the position servos holding the keyframe's joint angles with
+no controller; trunk height change against the keyframe and horizontal drift after 5 s. Targets (issue 16):
+within 2 cm, drift <= 5 cm.
 """
 
 from __future__ import annotations
@@ -19,6 +24,27 @@ import sys
 import time
 
 import numpy as np
+
+
+def standing(model, control, seconds: float = 5.0) -> dict:
+    """Trunk height change (m) against the keyframe and horizontal drift (m) after ``seconds``: under the trot at a
+    zero command, and passive (the servos holding the keyframe's angles, no controller)."""
+    import mujoco
+
+    from feelwm_jax.sim import locomotion as lo
+
+    d = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, d, 0)
+    z0, xy0 = float(d.qpos[2]), d.qpos[:2].copy()
+    for _ in range(int(round(seconds / model.opt.timestep))):
+        mujoco.mj_step(model, d)
+    passive = {"dz_m": float(d.qpos[2]) - z0, "drift_m": float(np.linalg.norm(d.qpos[:2] - xy0))}
+    run = lo.track_in_mujoco(model, lambda t: (0.0, 0.0, 0.0), seconds, control=control)
+    trot = {"dz_m": float(run["pos"][-1, 2]) - z0, "drift_m": float(np.linalg.norm(run["pos"][-1, :2] - xy0)),
+            "max_drift_m": float(np.max(np.linalg.norm(run["pos"][:, :2] - xy0, axis=1)))}
+    r4 = lambda x: {k: round(v, 4) for k, v in x.items()}
+    return {"seconds": seconds, "keyframe_z_m": z0, "trot_zero_command": r4(trot), "passive_keyframe": r4(passive),
+            "trot_meets_targets": abs(trot["dz_m"]) <= 0.02 and trot["max_drift_m"] <= 0.05}
 
 
 def main(argv=None) -> int:
@@ -38,8 +64,12 @@ def main(argv=None) -> int:
     model = lo.flat_ground_model()
     control = jax.jit(lambda t, q, v, w, c: lo.trot_control(cfg, t, q, v, w, c))
     result = {"benchmark": "locomotion", "machine": machine(), "config": cfg.__dict__, "ground": "flat",
-              "targets": {"vx_rms": 0.1, "wz_rms": 0.15, "falls_per_10_min": 0}, "forward": [], "turning": []}
+              "targets": {"vx_rms": 0.1, "wz_rms": 0.15, "falls_per_10_min": 0, "stand_dz_m": 0.02,
+                          "stand_drift_m": 0.05}, "forward": [], "turning": []}
     t0 = time.perf_counter()
+    result["standing"] = standing(model, control)
+    progress(f"[bench locomotion] standing 5 s: trot at zero command dz {result['standing']['trot_zero_command']}, "
+             f"passive keyframe {result['standing']['passive_keyframe']}")
     for kind, cmds in (("forward", [(v, 0.0, 0.0) for v in (0.0, 0.2, 0.4, 0.6, 0.8)]),
                        ("turning", [(0.0, 0.0, w) for w in (-0.8, -0.4, 0.4, 0.8)] + [(0.4, 0.0, 0.5)])):
         for cmd in cmds:

@@ -12,8 +12,8 @@ noise_correlation_s --values 1000,0,0``) or of ``closed_loop.LoopConfig``
 (goal_radius, pass_corridor, replan_every, warm_start_keep); ``--set FIELD=VALUE`` fixes other fields of
 either for every row. Every value runs the same paired episodes (same starts, same keys) with the paper's
 planner (64 x 2) otherwise. Prints one JSON line per value (success, progress, yaw vibration, time to goal,
-executed speed, path length, how each episode ended) and writes them all to --out after every value (a
-crash loses nothing already measured).
+executed speed, path length, closest approach to the final goal, cross-track error, how each episode ended)
+and writes them all to --out after every value (a crash loses nothing already measured).
 """
 
 from __future__ import annotations
@@ -116,6 +116,9 @@ def main(argv=None) -> int:
                "executed_speed": float(speeds.mean()), "executed_speed_p10_p50_p90":
                    [round(float(x), 3) for x in np.percentile(speeds, [10, 50, 90])],
                "path_m": paths, "route_m": float(route.length),
+               # How near each episode came to the final goal (success: < 1 m), and how far it ran off the line.
+               "closest_to_goal_m": [round(float(t.metrics["closest_to_goal"]), 2) for t in res.traces],
+               "cross_track_m": [round(float(t.metrics["cross_track"]), 2) for t in res.traces],
                "ends": [t.end for t in res.traces], "time_limit_s": route.time_limit_s,
                "wall_s": round(time.time() - t0, 1)}
         rows.append(row)

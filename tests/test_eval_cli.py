@@ -106,6 +106,16 @@ def test_models_with_other_encoders_or_stats_are_not_evaluated_together(tmp_path
     assert shared_encoder([legged], robot="anymal")[0] is a.encoder
 
 
+def test_fidelity_cli_drives_the_robot_its_checkpoints_were_trained_on(tmp_path, capsys):
+    """`eval fidelity --robot` picks the simulated robot of the ranking half: a Husky checkpoint is refused for
+    the legged robot before anything is compiled or recorded."""
+    run, _ = _tiny_run(tmp_path, 0.5)
+    out = tmp_path / "fid"
+    assert cli.main(["eval", "fidelity", "--ckpt", str(run), "--robot", "anymal", "--out", str(out)]) == 2
+    assert "simulated anymal gives 65" in capsys.readouterr().err
+    assert not (out / "goals").exists()
+
+
 def test_every_method_and_metric_is_reported(evaluated):
     rc, out, _, _ = evaluated
     assert rc == 0

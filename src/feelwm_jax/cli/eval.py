@@ -114,7 +114,7 @@ def cmd_eval_fidelity(args) -> int:
         pcfg = _with_risk_floor(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
         result = evaluate_fidelity(models, routes_for(args.route, args.until_goal), args.out, pcfg, ranking,
                                    batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
-                                   seed=args.seed)
+                                   seed=args.seed, robot=args.robot)
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
     print(json.dumps({"out": args.out, "targets_met": result["targets_met"]}))
@@ -290,6 +290,8 @@ def _register_eval(add) -> None:
     f.add_argument("--ckpt", nargs="+", required=True, help="checkpoint or training run folders (one encoder)")
     f.add_argument("--dataset", default=None, help="their dataset (default: the one recorded in the checkpoint)")
     f.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
+    f.add_argument("--robot", choices=ROBOTS, default="husky",
+                   help="the simulated robot the checkpoints were trained on: the ranking half drives it")
     f.add_argument("--until-goal", type=int, default=None, help="only each route's section up to this route goal")
     f.add_argument("--out", required=True, help="folder: fidelity.json, fidelity_loss.png, fidelity_ranking.png")
     f.add_argument("--batches", type=int, default=16, help="held-out batches for the offline half")

@@ -24,6 +24,7 @@ from feelwm_jax.eval.candidate_fidelity import CandidateFidelityConfig, candidat
 from feelwm_jax.eval.fidelity import dataset_fidelity
 from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
 from feelwm_jax.eval.pipeline import shared_encoder
+from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.routes import as_route
 
 TARGETS = {"copy_ratio_at_1s": 0.7, "shuffle_gap": 0.2, "spearman": 0.6, "risk_auc": 0.75}  # issue 13
@@ -138,16 +139,18 @@ def targets_met(offline: dict, ranking: dict) -> dict:
 
 def evaluate_fidelity(models: dict, routes, out, pcfg: plan_mod.PlannerConfig, ranking_cfg=None, batches: int = 16,
                       batch_size: int = 16, goals_dir=None, goal_spacing_m: float | None = None, seed: int = 0,
-                      log=say) -> dict:
+                      robot: str = "husky", log=say) -> dict:
     """Both fidelity halves for ``models`` (name -> ``eval.models.LoadedModel``, sharing one encoder and proprio
-    statistics); writes ``out``; returns the JSON dict."""
+    statistics, trained on ``robot``: the ranking half records the goals and drives the candidates with it);
+    writes ``out``; returns the JSON dict."""
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    encoder, stats = shared_encoder(models)
+    encoder, stats = shared_encoder(models, robot)
+    env_cfg = EnvConfig(robot=robot)
     ranking_cfg = ranking_cfg or CandidateFidelityConfig()
     result = {"checkpoints": {n: str(m.checkpoint) for n, m in models.items()},
-              "datasets": {n: str(m.dataset) for n, m in models.items()}, "encoder": encoder.spec.name,
+              "datasets": {n: str(m.dataset) for n, m in models.items()}, "encoder": encoder.spec.name, "robot": robot,
               "planner": {"candidates": pcfg.num_candidates, "step_durations_s": list(pcfg.step_durations_s),
                           "prior_mean": list(pcfg.prior_mean), "prior_std": list(pcfg.prior_std),
                           "noise_correlation_s": pcfg.noise_correlation_s, "goal_objective": pcfg.goal_objective},
@@ -160,10 +163,11 @@ def evaluate_fidelity(models: dict, routes, out, pcfg: plan_mod.PlannerConfig, r
         _write(out / "fidelity.json", result)
     plot_loss(result["offline"], out / "fidelity_loss.png")
     routes = [as_route(r) for r in routes]
-    goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m or GOAL_SPACING_M, log=log)
+    goals = load_or_record_goals(goals_dir or out / "goals", routes, goal_spacing_m or GOAL_SPACING_M,
+                                 env_cfg=env_cfg, log=log)
     for r in routes:
         got = candidate_fidelity({n: (m.params, m.model_cfg) for n, m in models.items()}, [r], goals, encoder,
-                                 stats, pcfg, ranking_cfg, log=log)
+                                 stats, pcfg, ranking_cfg, env_cfg=env_cfg, log=log)
         result["ranking"].update(got)
         _write(out / "fidelity.json", result)
     if result["ranking"]:
