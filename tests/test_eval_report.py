@@ -215,6 +215,16 @@ def test_comparison_paragraph_follows_the_numbers(report):
     assert "no difference is resolved" in text  # park has one episode per method
 
 
+def test_comparison_of_routes_with_one_method_each():
+    """Two routes with one method each (e.g. `eval closed-loop --controllers oracle --route forest hill`): nothing
+    to compare, said per route, and no cross-route sentence."""
+    from feelwm_jax.eval.report import compare_text
+
+    text = compare_text([make_result("forest", METHODS[:1], 2, video=False),
+                         make_result("park", METHODS[:1], 1, video=False)])
+    assert text.count("one method only, nothing to compare") == 2 and "on every route" not in text
+
+
 def test_paired_video_frames_and_width(report, results):
     out, _ = report
     cap = cv2.VideoCapture(str(out / "paired_forest.mp4"))

@@ -176,7 +176,8 @@ def compare_text(results) -> str:
                 sents.append("Paired by start pose, " + "; ".join(pairs) + ".")
         sents.append(_failures(r))
         out.append(head + " ".join(s for s in sents if s))
-    if len(results) > 1 and best_sr[0] is not None and len(best_sr) == len(results) and len(set(best_sr)) == 1:
+    # best_sr has a name per route that compared methods (none where each route ran one method only)
+    if len(results) > 1 and len(best_sr) == len(results) and best_sr[0] is not None and len(set(best_sr)) == 1:
         out.append(f"{best_sr[0]} had the highest SR on every route.")
     out.append("Realized roughness is each episode's std of vertical acceleration over its own duration, so an "
                "episode that ends early is measured over a shorter drive.")
