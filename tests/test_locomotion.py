@@ -45,14 +45,32 @@ def test_trot_in_place_forward_and_turning(world):
     # Upright throughout: the trunk tilts <= 8 deg (measured; 22-28 deg when the feet were levelled in pitch and
     # roll, see TrotConfig.level_pitch), so up > 0.97 (14 deg); a fall is > 60.
     pos, yaw, up = _drive(world, (0.5, 0.0, 0.0), 10.0)
-    assert up > 0.97 and pos[-1, 0] > 3.0  # walks forward (measured: 3.3 m in 10 s, 0.37 m/s for 0.5 asked)
+    # Walks forward at the asked speed: measured 4.15 m in 10 s (ramped in over 1 s); 3.3 m without the speed
+    # integral (TrotConfig.speed_ki = 0), when the trunk made 0.37 m/s of 0.5 asked.
+    assert up > 0.97 and pos[-1, 0] > 3.8
     pos, _, _ = _drive(world, (0.5, 0.0, 0.0), 16.0)
     at_5m = int(np.argmax(pos[:, 0] > 5.0))
-    assert pos[at_5m, 0] > 5.0 and np.abs(pos[:at_5m + 1, 1]).max() < 0.3  # 5 m straight (measured: 0.13 m off)
+    assert pos[at_5m, 0] > 5.0 and np.abs(pos[:at_5m + 1, 1]).max() < 0.3  # 5 m straight (measured: 0.24 m off)
     _, yaw, up = _drive(world, (0.0, 0.0, 0.8), 8.0)
     assert up > 0.97 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 5.8 rad in 8 s)
     _, yaw, up = _drive(world, (0.3, 0.0, -0.5), 8.0)
     assert up > 0.97 and yaw[-1] < -2.0  # and a negative one right (-3.6 rad)
+
+
+def test_command_filter_integrates_the_speed_shortfall_within_its_bound():
+    cfg = lo.TrotConfig()
+    step = jax.jit(lambda s, c, m: lo.filter_command(cfg, s, c, m, 0.02))
+    state = jnp.zeros(lo.FILTER_STATE)
+    for _ in range(25):  # 0.5 s asked 0.4 m/s (reached after the 0.4 s slew), measured standing still
+        tracked, state = step(state, jnp.array([0.4, 0.0, 0.0]), jnp.array([0.0, 0.0]))
+    assert float(tracked[0]) == pytest.approx(0.4 + cfg.speed_ki * (0.4 * 0.5 - 0.5 * 0.4 * 0.4), abs=0.01)
+    for _ in range(100):  # the integral saturates at speed_integral_max
+        tracked, state = step(state, jnp.array([0.4, 0.0, 0.0]), jnp.array([0.0, 0.0]))
+    assert float(tracked[0]) == pytest.approx(0.4 + cfg.speed_ki * cfg.speed_integral_max, abs=1e-5)
+    assert float(tracked[2]) == 0.0  # no yaw error, no yaw correction
+    for _ in range(50):  # measured faster than asked: the boost unwinds
+        tracked, state = step(state, jnp.array([0.4, 0.0, 0.0]), jnp.array([0.6, 0.0]))
+    assert float(tracked[0]) < 0.4 + cfg.speed_ki * cfg.speed_integral_max - 0.15
 
 
 def test_tracking_error_of_a_known_run():

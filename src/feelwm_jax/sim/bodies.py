@@ -133,15 +133,16 @@ class LeggedBody:
 
     def control(self, data, window, t, v, omega, ctrl_state, dt):
         """Servo targets of the trot tracking (v, 0, omega) through its command filter
-        (``locomotion.filter_command``: slewed, the yaw rate's error integrated; its state is ``ctrl_state``), at
-        episode time ``t`` (the trot clock), from the IMU's orientation, velocity and rates."""
+        (``locomotion.filter_command``: slewed, the yaw rate's and forward speed's errors integrated; its state is
+        ``ctrl_state``), at episode time ``t`` (the trot clock), from the IMU's orientation, velocity and rates."""
         del window
         sd, ids = data.sensordata, self.ids
         gyro = sd[ids["imu_gyro"]:ids["imu_gyro"] + 3]
+        quat, vel = sd[ids["base_quat"]:ids["base_quat"] + 4], sd[ids["imu_vel"]:ids["imu_vel"] + 3]
+        measured = jnp.stack([lo.horizontal_velocity(quat, vel)[0], gyro[2]])
         cmd, ctrl_state = lo.filter_command(self.trot, ctrl_state, jnp.stack([v, jnp.zeros_like(v), omega]),
-                                            gyro[2], dt)
-        ctrl, _ = lo.trot_control(self.trot, t, sd[ids["base_quat"]:ids["base_quat"] + 4],
-                                  sd[ids["imu_vel"]:ids["imu_vel"] + 3], gyro, cmd)
+                                            measured, dt)
+        ctrl, _ = lo.trot_control(self.trot, t, quat, vel, gyro, cmd)
         return ctrl, ctrl_state.astype(jnp.float32)
 
     def extra_failures(self, data) -> dict:

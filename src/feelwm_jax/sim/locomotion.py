@@ -89,8 +89,12 @@ class TrotConfig:
     stand_height_m: float = 0.529  # foot centres below the trunk origin in the horizontal frame (the keyframe)
     raibert_gain: float = 0.05  # s: touchdown shift per m/s of velocity error
     step_limit_m: float = 0.15  # clip of the Raibert shift
-    velocity_gain: float = 1.0  # stride boost per unit of velocity shortfall (cmd - measured), per axis
-    stride_scale: float = 1.2  # feed-forward: the stride asks for this times the command (the feet slip back)
+    # Stride boost per unit of velocity shortfall (cmd - measured), per axis, and the stride's feed-forward share
+    # of the command. With the speed integral below these are 0.5 and 1.0 (without it 1.0 and 1.2): measured
+    # (benchmarks/README.md, locomotion), the old pair with the integral fell at 0.8 m/s; the stride is as long
+    # as this trot can take, and the trunk tops out near 0.63 m/s however it is pushed.
+    velocity_gain: float = 0.5
+    stride_scale: float = 1.0
     yaw_gain: float = 1.0  # the same for the yaw rate
     # Attitude feedback (m of stance-leg length per rad of roll / pitch, and per rad/s): off. Measured: on flat
     # ground (C MuJoCo) kp 0.6 / kd 0.05 slowed the walk 0.41 -> 0.32 m/s; on the MJX slopes kp 0.3-1.2 made the
@@ -115,6 +119,11 @@ class TrotConfig:
     # walk's heading drifted (0.40 m sideways after 5 m).
     yaw_ki: float = 1.0
     yaw_integral_max: float = 0.2  # rad (0.5 fell once in the 10 random minutes, 0.2 not)
+    # The same for the forward speed (its error's integral, m, times speed_ki, added to the tracked vx): the stance
+    # feet slip and the servos lag, so the trunk made 73-76 % of every commanded speed with the stride
+    # feed-forward and the proportional boost alone (benchmarks/README.md, locomotion).
+    speed_ki: float = 1.0
+    speed_integral_max: float = 0.3  # m
     kp: float = 150.0  # the servos' gain (anymal.xml), for the feed-forward offset
     gravity: float = 9.81
     mass_kg: float = TRUNK_MASS_TOTAL
@@ -123,20 +132,30 @@ class TrotConfig:
 PHASE_OFFSET = np.array([0.0, 0.5, 0.5, 0.0])  # LF + RH, then RF + LH
 
 
-FILTER_STATE = 4  # the slewed (vx, vy, yaw rate) and the yaw-rate error's integral
+FILTER_STATE = 5  # the slewed (vx, vy, yaw rate), the yaw-rate error's integral and the forward speed error's
 
 
-def filter_command(cfg: TrotConfig, state, cmd, yaw_rate, dt):
+def horizontal_velocity(quat, vel_body):
+    """The trunk's linear velocity [3] in its horizontal (yaw-aligned) frame, from its world orientation ``quat``
+    (w, x, y, z) and its velocity in the trunk frame."""
+    roll, pitch = geo.rpy_from_quat(quat, jnp)[:2]
+    return _ry(pitch) @ _rx(roll) @ vel_body
+
+
+def filter_command(cfg: TrotConfig, state, cmd, measured, dt):
     """(the command the trot tracks, the new state [FILTER_STATE]) for the asked ``cmd`` (vx, vy, yaw rate): ``cmd``
     approached from the state's at no more than ``max_accel`` / ``max_yaw_accel`` over ``dt`` seconds, and the
-    integral of its yaw-rate error against the measured ``yaw_rate`` (clipped) added back times ``yaw_ki``. The
-    caller keeps the state (zeros at the start)."""
-    previous, integral = state[:3], state[3]
+    integrals of its yaw-rate and forward-speed errors against ``measured`` = (forward speed in the horizontal
+    frame, yaw rate), each clipped, added back times ``yaw_ki`` / ``speed_ki``. The caller keeps the state (zeros
+    at the start)."""
+    previous, integrals = state[:3], state[3:5]
     step = jnp.asarray([cfg.max_accel, cfg.max_accel, cfg.max_yaw_accel]) * dt
     slewed = previous + jnp.clip(jnp.asarray(cmd) - previous, -step, step)
-    integral = jnp.clip(integral + (slewed[2] - yaw_rate) * dt, -cfg.yaw_integral_max, cfg.yaw_integral_max)
-    tracked = slewed.at[2].add(cfg.yaw_ki * integral)
-    return tracked, jnp.concatenate([slewed, integral[None]])
+    bound = jnp.asarray([cfg.yaw_integral_max, cfg.speed_integral_max])
+    error = jnp.stack([slewed[2] - measured[1], slewed[0] - measured[0]])
+    integrals = jnp.clip(integrals + error * dt, -bound, bound)
+    tracked = slewed.at[2].add(cfg.yaw_ki * integrals[0]).at[0].add(cfg.speed_ki * integrals[1])
+    return tracked, jnp.concatenate([slewed, integrals])
 
 
 def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
@@ -221,9 +240,10 @@ def track_in_mujoco(model, commands, seconds: float, cfg: TrotConfig | None = No
         t = k * control_dt
         cmd = np.asarray(commands(t), np.float32)
         gyro = jnp.asarray(d.sensordata[adr["imu_gyro"]:adr["imu_gyro"] + 3])
-        tracked, state = filter_command(cfg, state, cmd, gyro[2], control_dt)
-        ctrl, _ = control(t, jnp.asarray(d.qpos[3:7]), jnp.asarray(d.sensordata[adr["imu_vel"]:adr["imu_vel"] + 3]),
-                          gyro, tracked)
+        quat, vel = jnp.asarray(d.qpos[3:7]), jnp.asarray(d.sensordata[adr["imu_vel"]:adr["imu_vel"] + 3])
+        tracked, state = filter_command(cfg, state, cmd, jnp.stack([horizontal_velocity(quat, vel)[0], gyro[2]]),
+                                        control_dt)
+        ctrl, _ = control(t, quat, vel, gyro, tracked)
         d.ctrl[:] = np.asarray(ctrl)
         for _ in range(substeps):
             mujoco.mj_step(model, d)
