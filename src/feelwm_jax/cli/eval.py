@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from feelwm_jax import encoders, parallel, plan
+from feelwm_jax import encoders, parallel, plan, similarity
 from feelwm_jax.bench import closed_loop as closed_loop_bench
 from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
 from feelwm_jax.cli import UserError
@@ -64,10 +64,11 @@ def cmd_eval_closed_loop(args) -> int:
         params.append(None)
     loop = LoopConfig(replan_every=args.replan_every, goal_radius=args.goal_radius)
     if models:
-        pcfg = _with_risk_floor(planner_for(models[0].model_cfg, args.candidates, args.iterations), args)
+        pcfg = _with_planner_args(planner_for(models[0].model_cfg, args.candidates, args.iterations), args)
     else:
-        pcfg = plan.PlannerConfig(num_candidates=args.candidates, iterations=args.iterations)
-    notes = [f"robot: {args.robot}",
+        pcfg = _with_planner_args(plan.PlannerConfig(num_candidates=args.candidates, iterations=args.iterations),
+                                  args)
+    notes = [f"robot: {args.robot}", f"planner goal objective: {pcfg.goal_objective}",
              f"checkpoints: {', '.join(str(m.checkpoint) for m in models) or 'none (model-free methods)'}",
              f"encoder: {encoder.spec.name}" + (f"; dataset {models[0].dataset}" if models else
                                                  f" ({encoder.spec.weights or 'training-free'})")]
@@ -111,7 +112,7 @@ def cmd_eval_fidelity(args) -> int:
             models[name] = m
         if args.driver == "model":
             ranking = dataclasses.replace(ranking, driver=next(iter(models)))
-        pcfg = _with_risk_floor(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
+        pcfg = _with_planner_args(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
         result = evaluate_fidelity(models, routes_for(args.route, args.until_goal), args.out, pcfg, ranking,
                                    batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
                                    seed=args.seed, robot=args.robot)
@@ -225,14 +226,17 @@ def routes_for(names, until_goal: int | None):
         raise UserError(str(e)) from e
 
 
-def _with_risk_floor(pcfg, args):
-    """The planner config with ``--risk-std-floor`` applied when given."""
-    return pcfg if args.risk_std_floor is None else dataclasses.replace(pcfg, risk_std_floor=args.risk_std_floor)
+def _with_planner_args(pcfg, args):
+    """The planner config with ``--risk-std-floor`` and ``--goal-objective`` applied where given."""
+    given = {"risk_std_floor": args.risk_std_floor, "goal_objective": args.goal_objective}
+    return dataclasses.replace(pcfg, **{k: v for k, v in given.items() if v is not None})
 
 
-def _risk_floor_arg(p) -> None:
+def _planner_args(p) -> None:
     p.add_argument("--risk-std-floor", type=float, default=None, help="floor of the risk term's spread in the "
                    "planner's score (default: plan.PlannerConfig's)")
+    p.add_argument("--goal-objective", choices=similarity.GOAL_OBJECTIVES, default=None,
+                   help="the planner's goal term (default: plan.PlannerConfig's; the paper's is cosine)")
 
 
 def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> None:
@@ -280,7 +284,7 @@ def _register_eval(add) -> None:
     c.add_argument("--robot", choices=ROBOTS, default="husky",
                    help="the simulated robot: husky (wheeled) or anymal (legged); checkpoints must be trained on it")
     c.add_argument("--lambda-fail", type=float, nargs="+", default=[1.0], help="risk weight(s) of the score")
-    _risk_floor_arg(c)
+    _planner_args(c)
     c.add_argument("--controllers", nargs="*", default=list(CONTROLLER_BY_KIND), choices=list(CONTROLLER_BY_KIND),
                    help="model-free methods to run alongside (none: --controllers)")
     c.add_argument("--out", required=True, help="report folder (report.md, metrics.json, figures, video)")
@@ -310,7 +314,7 @@ def _register_eval(add) -> None:
                    help="who drives between the scored states: 'reference' (the reference-line follower) or "
                    "'model' (the first --ckpt, planning in closed loop as eval closed-loop does: the states its "
                    "own closed loop visits)")
-    _risk_floor_arg(f)
+    _planner_args(f)
     f.add_argument("--goals-dir", default=None, help="cache of recorded goal sets (default OUT/goals)")
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=cmd_eval_fidelity)
