@@ -55,7 +55,7 @@ def evaluated(tmp_path_factory):
     out = tmp / "report"
     rc = cli.main(["eval", "closed-loop", "--ckpt", str(run), "--route", "park", "--episodes", "2",
                    "--candidates", "8", "--iterations", "1", "--lambda-fail", "1", "0", "--time-limit", "0.6",
-                   "--out", str(out), "--goals-dir", str(tmp / "goals")])
+                   "--goal-objective", "neg_l2", "--out", str(out), "--goals-dir", str(tmp / "goals")])
     return rc, out, run, ds
 
 
@@ -138,6 +138,7 @@ def test_every_method_and_metric_is_reported(evaluated):
         assert agg["n"] == 2 and agg["progress"]["n"] == 2
     report = (out / "report.md").read_text()
     assert all(n in report for n in names)
+    assert "planner goal objective: neg_l2" in data["notes"]  # --goal-objective reached the planner
 
 
 def test_episodes_are_paired_across_methods(evaluated):

@@ -47,7 +47,11 @@ def toy_rollout(start, actions, risk_scale=1.0, risk_offset=0.0):
 
 START = jnp.zeros(3)
 GOAL_XY = jnp.array([2.5, 0.0])
-CFG = plan.PlannerConfig(num_candidates=256, iterations=6)
+# The toy's tokens are built for the cosine (a Gaussian bump of similarity at the goal), so its CEM tests pin the
+# paper's objective; the default (neg_l1) gets its own goal-reaching test below. Measured on this toy (seeds 0-3):
+# at lambda_fail = 1 the cosine plan clears the hazard in 4 of 4 seeds, neg_l1's in 2 of 4 (at 2: 4 of 4): its
+# goal term falls off linearly, not as a bump, and outweighs the same risk z-score nearer the start.
+CFG = plan.PlannerConfig(num_candidates=256, iterations=6, goal_objective="cosine")
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +70,14 @@ def test_cem_reaches_the_goal(toy_planner):
     assert p.elite_mean.shape == (6, 8, 3) and p.elite_scores.shape == (6, CFG.num_elites)
     # Later iterations find better elites.
     assert float(p.elite_goal_similarity[-1, 0]) >= float(p.elite_goal_similarity[0, 0])
+
+
+@pytest.mark.parametrize("objective", [o for o in similarity.GOAL_OBJECTIVES if o != "cosine"])
+def test_cem_reaches_the_goal_with_the_other_objectives(objective):
+    assert plan.PlannerConfig().goal_objective in similarity.GOAL_OBJECTIVES
+    cfg = dataclasses.replace(CFG, goal_objective=objective)
+    p = jax.jit(lambda key: plan.plan(toy_rollout, START, tokens_at(GOAL_XY), key, 0.0, cfg))(jax.random.key(0))
+    assert np.linalg.norm(_trajectory(p)[-1] - np.asarray(GOAL_XY)) < 0.3
 
 
 def test_risk_term_steers_around_the_hazard(toy_planner):

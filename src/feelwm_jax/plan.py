@@ -43,7 +43,11 @@ class PlannerConfig:
     prior_mean: tuple[float, float, float] = (0.5, 0.0, 0.0)  # action prior at the first iteration
     prior_std: tuple[float, float, float] = (0.4, 0.02, 0.5)
     min_std: tuple[float, float, float] = (0.02, 0.005, 0.02)  # std floor
-    goal_objective: str = "cosine"  # the goal term s_goal: see GOAL_OBJECTIVES (paper: "cosine")
+    # The goal term s_goal: see GOAL_OBJECTIVES. Departure from the paper ("cosine"): minus the mean absolute
+    # difference of layer-normed tokens (V-JEPA 2-AC's). Measured (README, "Method choices"): the true-view oracle
+    # with it reached park's goal in 10 / 10 episodes (cosine 7 / 10) and progressed 95.0 / 92.7 % on forest /
+    # hill (cosine 67.9 / 89.8 %); the goal-signal bench chose arcs as well or better on every route.
+    goal_objective: str = "neg_l1"
     # Floor of the risk term's spread in z(r_fail) (ours; 0 = the paper's plain z-score): see ``combine``.
     # Measured (README, "Method choices"): on park, where every candidate is safe, the plain z-score let
     # risk noise of ~1e-3 steer the plan ~0.3 rad left of what the goal term chose (closed loop progress

@@ -445,7 +445,8 @@ def _fitted_pca(kind: str, grid: int, dim: int, views: list[RouteViews], tmpdir)
 
 
 def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "patch_randproj", "patch_pca",
-                                     "patch_pca_white"), grids=(4, 8), dim: int = 64, objectives=("cosine",),
+                                     "patch_pca_white"), grids=(4, 8), dim: int = 64,
+                      objectives=(plan_mod.PlannerConfig.goal_objective,),
                       routes=("park", "forest", "hill"), cfg: GoalSignalConfig | None = None, eval_seed: int = 0,
                       fit_seeds=(1, 2), fit_repeats: int = 1, conv_weights=None, dinov2_weights=None,
                       env_cfg=None, log=say) -> dict:

@@ -355,7 +355,8 @@ def _register_bench_goal_signal(add) -> None:
                                                      "patch_pca", "patch_pca_white"])
     b.add_argument("--grids", type=int, nargs="+", default=[4, 8], help="patch grids of the training-free ones")
     b.add_argument("--dim", type=int, default=64, help="token width of the patch encoders")
-    b.add_argument("--objectives", nargs="+", default=["cosine"], choices=["cosine", "neg_l1", "neg_l2"])
+    b.add_argument("--objectives", nargs="+", default=[plan.PlannerConfig.goal_objective],
+                   choices=similarity.GOAL_OBJECTIVES, help="goal terms to score with (default: the planner's)")
     b.add_argument("--route", nargs="+", default=["park", "forest", "hill"])
     b.add_argument("--terrain-seed", type=int, default=0, help="the world the encoders are judged on")
     b.add_argument("--fit-seeds", type=int, nargs="+", default=[1, 2], help="terrain seeds the PCAs are fitted on")
