@@ -130,14 +130,14 @@ def test_reference_controllers_pursue_their_lines(loop_run):
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     for i in range(1, STEPS):
         pose = log["pose"][i - 1, ref_w].astype(np.float64)
-        expect = _pursuit_action(route.reference, pose, loop.cfg.lookahead, loop.cfg.baseline_speed, cfg)
+        expect = _pursuit_action(route.reference, pose, loop.cfg.lookahead, loop.baseline_speed, cfg)
         np.testing.assert_allclose(log["action"][i, ref_w], expect, atol=1e-4)
         pose = log["pose"][i - 1, straight_w]
         goal = np.asarray(loop.goal_xy)[straight_w, log["goal_index"][i - 1, straight_w]]
         v, om = ctl.pursue_point(f32(pose[:2]), f32(pose[5]), f32(goal), f32(loop.pcfg.rate_high[0]), cfg.control)
         np.testing.assert_allclose(log["action"][i, straight_w], np.asarray(ctl.twist_to_pose_change(v, om, f32(0.1))),
                                    atol=1e-4)
-    assert loop.straight_speed == 1.0
+    assert loop.straight_speed == 1.0 and loop.baseline_speed == 0.6  # the Husky's reference speed
     for w in (ref_w, straight_w):
         assert log["pose"][-1, w, 0] > log["pose"][0, w, 0]
         assert np.all(log["action"][:, w, 0] > 0)

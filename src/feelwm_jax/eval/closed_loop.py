@@ -43,7 +43,7 @@ from feelwm_jax.geometry import pose_change
 from feelwm_jax.schema import PROPRIO_CHANNELS
 from feelwm_jax.sim import control as ctl
 from feelwm_jax.sim.env import BatchedEnv, State
-from feelwm_jax.sim.explore import reference_action
+from feelwm_jax.sim.explore import reference_action, reference_speed
 from feelwm_jax.sim.views import ViewRenderer
 
 METHOD_KINDS = ("model", "reference", "straight", "oracle")
@@ -83,7 +83,7 @@ class LoopConfig:
     replan_every: int = 4  # control steps between replans (paper)
     goal_radius: float = 1.0  # m: privileged-position rule that advances to the next goal (ours)
     pass_corridor: float = 3.0  # m: ... or once the goal is passed within this distance (0: radius only)
-    baseline_speed: float = 0.6  # m/s of the reference-line follower
+    baseline_speed: float | None = None  # m/s of the reference-line follower; None: the robot's reference speed
     lookahead: float = 1.2  # m: the reference-line follower's pursuit point
     straight_speed: float | None = None  # m/s of straight-to-goal; None: the planner's top speed
     # Warm start: each replan's CEM mean starts at prior + keep x (previous plan shifted by its age - prior),
@@ -224,6 +224,8 @@ class ClosedLoop:
         self.oracle_views = ViewRenderer(self.env, n_oracle * planner_cfg.num_candidates) if n_oracle else None
         speed = planner_cfg.rate_high[0] if loop_cfg.straight_speed is None else loop_cfg.straight_speed
         self.straight_speed = float(speed)
+        self.baseline_speed = float(reference_speed(self.env.cfg.robot) if loop_cfg.baseline_speed is None
+                                    else loop_cfg.baseline_speed)
         self.mesh = self._fit(mesh)
 
     def current_goal_tokens(self, goal_index, sl: slice = slice(None)):
@@ -307,7 +309,7 @@ class ClosedLoop:
     def _controller_actions(self, state: State, goal_index):
         """Actions [B, 4] of the reference-line follower and of straight-to-goal, for every world."""
         env, cfg = self.env, self.cfg
-        ref = jax.vmap(lambda s: reference_action(env, None, s, cfg.baseline_speed, cfg.lookahead)[0])(state)
+        ref = jax.vmap(lambda s: reference_action(env, None, s, self.baseline_speed, cfg.lookahead)[0])(state)
 
         def straight(s, target):
             pose = s.obs["pose"]

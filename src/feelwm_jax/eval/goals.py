@@ -29,7 +29,7 @@ from feelwm_jax.eval import say
 from feelwm_jax.eval.first_episodes import drive_first_episodes
 from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
-from feelwm_jax.sim.explore import make_drive_chunk, reference_action
+from feelwm_jax.sim.explore import make_drive_chunk, reference_action, reference_speed
 from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.terrain import load_world_spec
 from feelwm_jax.sim.world import build_world, with_routes
@@ -106,14 +106,16 @@ def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
     return np.concatenate([idx, [len(xy) - 1]]).astype(np.int64)
 
 
-def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, env_cfg: EnvConfig | None = None,
-                 chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
-    """Drive every route's reference line once (one world per route) and keep its goal frames."""
+def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float | None = None,
+                 env_cfg: EnvConfig | None = None, chunk_steps: int = 50, log=say) -> dict[str, GoalSet]:
+    """Drive every route's reference line once (one world per route) and keep its goal frames. ``speed``: m/s
+    asked of the follower (None: the robot's ``explore.reference_speed``)."""
 
     rs = [as_route(r) for r in routes]
     routes = [r.name for r in rs]
     limit = max(r.time_limit_s for r in rs)
     env_cfg = env_cfg or EnvConfig()
+    speed = reference_speed(env_cfg.robot) if speed is None else speed
     cfg = dataclasses.replace(env_cfg, start="all", episode_seconds=limit,
                               goal_radius=min(ARRIVAL_M, env_cfg.goal_radius))
     world = with_routes(build_world(cfg.world, cfg.terrain_seed, cfg.robot), *rs)
@@ -174,7 +176,7 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6, 
     return out_sets
 
 
-def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, speed: float = 0.6,
+def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, speed: float | None = None,
                          env_cfg: EnvConfig | None = None, log=say) -> dict[str, GoalSet]:
     """Goal sets from ``cache_dir/goals_{route}_{spacing}m.npz``, recording (and saving) the missing ones
     and those recorded in another world (``world_fingerprint``). ``routes``: names or Route objects (e.g.
@@ -182,6 +184,7 @@ def load_or_record_goals(cache_dir, routes, spacing_m: float = GOAL_SPACING_M, s
 
     by_name = {r.name: r for r in (as_route(x) for x in routes)}
     routes = list(by_name)
+    speed = reference_speed((env_cfg or EnvConfig()).robot) if speed is None else speed
     cache_dir = Path(cache_dir)
     path = lambda r: cache_dir / f"goals_{r}_{spacing_m:g}m.npz"
     have = {}

@@ -149,6 +149,18 @@ def pursue_polyline(env: RoughTerrainEnv, points, n, state: State, speed: float,
     return ctl.twist_to_pose_change(v, omega, jnp.asarray(env.cfg.control_dt))
 
 
+# m/s asked of the privileged reference-line follower (goal recording, the closed loop's baseline) per robot. The
+# legged trot, which walks the asked speed since its forward-speed integral, rolled over on the forest's line at
+# 0.6 and on the hill's at 0.45 (it walked those lines at 0.44-0.47 m/s before, asked 0.6).
+REFERENCE_SPEED = {"husky": 0.6, "anymal": 0.45}
+
+
+def reference_speed(robot: str) -> float:
+    if robot not in REFERENCE_SPEED:
+        raise ValueError(f"no reference speed for robot {robot!r}; known: {', '.join(REFERENCE_SPEED)}")
+    return REFERENCE_SPEED[robot]
+
+
 def reference_action(env: RoughTerrainEnv, pstate, state: State, speed: float = 0.6, lookahead: float = 1.2):
     """The privileged reference-line follower: pure pursuit along the route's safe reference line (no
     noise). ``pstate`` is passed through."""
