@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from feelwm_jax import model, plan, planner_model
+from feelwm_jax import model, plan, planner_model, similarity
 from feelwm_jax.bench.torch_reference import TorchFeelWM, cem_plan
 
 torch.set_grad_enabled(False)
@@ -46,11 +46,12 @@ def test_step_and_proprio_encoder_match_jax(tiny_cfg, action_input, action_block
     np.testing.assert_allclose(risk.numpy(), out.risk_logit, atol=1e-5)
 
 
-def test_cem_plan_matches_jax_plan(tiny_cfg):
+@pytest.mark.parametrize("objective", similarity.GOAL_OBJECTIVES)
+def test_cem_plan_matches_jax_plan(tiny_cfg, objective):
     cfg = tiny_cfg.model
     params = _params(cfg)
     ref = TorchFeelWM(jax.device_get(params), cfg)
-    pcfg = plan.PlannerConfig(num_candidates=32, iterations=2)
+    pcfg = plan.PlannerConfig(num_candidates=32, iterations=2, goal_objective=objective)
     t = cfg.context_frames
     k = jax.random.split(jax.random.key(3), 5)
     tokens = jax.random.normal(k[0], (t, cfg.num_tokens, cfg.token_dim))

@@ -187,6 +187,19 @@ def _standardize(x, std_floor: float = 0.0):
     return (x - x.mean()) / std if float(std) > 1e-8 else torch.zeros_like(x)
 
 
+def goal_score(final, goal, objective: str):
+    """``similarity.goal_score`` in PyTorch: final [K, N, E], goal [N, E] -> [K] (higher is closer)."""
+    if objective == "cosine":
+        return F.cosine_similarity(final, goal[None], dim=-1, eps=1e-8).mean(dim=-1)
+    norm = lambda x: (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-6)
+    diff = norm(final) - norm(goal)[None]
+    if objective == "neg_l1":
+        return -diff.abs().mean(dim=(-2, -1))
+    if objective == "neg_l2":
+        return -(diff * diff).mean(dim=(-2, -1))
+    raise ValueError(f"unknown goal objective {objective!r}")
+
+
 @torch.no_grad()
 def cem_plan(model: TorchFeelWM, rollout, tokens, proprio, past_actions, goal, noise, pcfg, lambda_fail: float):
     """The CEM of ``feelwm_jax.plan.plan`` for one robot, in eager PyTorch with Python loops.
@@ -209,7 +222,7 @@ def cem_plan(model: TorchFeelWM, rollout, tokens, proprio, past_actions, goal, n
         acts = torch.cat([rates * dt, dt.expand(pcfg.horizon, 1).expand(k, -1, -1)], dim=-1)
         acts = torch.cat([past_actions.expand(k, *past_actions.shape), acts], dim=1)
         final, risk = rollout(tokens_k, cond_k, acts)
-        s_goal = F.cosine_similarity(final, goal[None], dim=-1, eps=1e-8).mean(dim=-1)
+        s_goal = goal_score(final, goal, pcfg.goal_objective)
         s = _standardize(s_goal)
         if risk is not None:
             s = s - lambda_fail * _standardize(risk.mean(dim=-1), pcfg.risk_std_floor)
