@@ -146,3 +146,15 @@ def test_collect_build_dataset_and_train_the_legged_robot(tmp_path):
     summary = json.loads(run(["train", "--dataset", str(ds), "--preset", "tiny", "--steps", "3", "--batch-size", "4",
                               "--out", str(tmp_path / "run")]).strip().splitlines()[-1])
     assert summary["steps"] == 3 and np.isfinite(summary["final_loss"])
+
+
+def test_reference_follower_asks_the_legged_robot_its_own_speed(benv, start):
+    """The reference follower's default speed is the robot's (the trot rolled over on forest at Husky's 0.6)."""
+    from feelwm_jax.sim.explore import reference_action, reference_speed
+
+    env = benv.env
+    asked = lambda speed: jax.vmap(lambda s: reference_action(env, None, s, speed)[0])(start)
+    np.testing.assert_allclose(asked(None), asked(reference_speed("anymal")))
+    assert not np.allclose(asked(None), asked(0.6))
+    with pytest.raises(ValueError, match="no reference speed"):
+        reference_speed("rover")

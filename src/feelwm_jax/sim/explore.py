@@ -161,8 +161,9 @@ def reference_speed(robot: str) -> float:
     return REFERENCE_SPEED[robot]
 
 
-def reference_action(env: RoughTerrainEnv, pstate, state: State, speed: float = 0.6, lookahead: float = 1.2):
+def reference_action(env: RoughTerrainEnv, pstate, state: State, speed: float | None = None, lookahead: float = 1.2):
     """The privileged reference-line follower: pure pursuit along the route's safe reference line (no
-    noise). ``pstate`` is passed through."""
+    noise) at ``speed`` (default: the robot's ``reference_speed``). ``pstate`` is passed through."""
+    speed = reference_speed(env.cfg.robot) if speed is None else speed
     route = state.info["route"]
     return pursue_polyline(env, env.ref_points[route], env.ref_counts[route], state, speed, lookahead), pstate
