@@ -52,6 +52,24 @@ def test_train_synthetic_resume_and_refusals(tmp_path, capsys):
     assert main(args + ["--seed", "1", "--resume"]) == 2
     assert "another data source (seed: 0 != 1)" in capsys.readouterr().err
 
+    # A warm start: a fresh run from step 60's parameters, a new optimizer and schedule. It starts where the
+    # first run ended (the same held-out loss), records where it came from, and resumes only with it.
+    warm = tmp_path / "warm"
+    warm_args = args[:4] + ["--steps", "20", "--out", str(warm)] + args[8:] + ["--init-from", str(run)]
+    assert main(warm_args) == 0
+    out = capsys.readouterr().out
+    assert "warm start from" in out and "step_00000060" in out
+    warm_summary = _last_json(out)
+    assert warm_summary["init_from"] == {"checkpoint": str(run / "checkpoints" / "step_00000060"), "step": 60}
+    assert warm_summary["initial_loss"] == pytest.approx(summary["final_loss"], rel=1e-5)
+    assert main(warm_args[:-2] + ["--resume"]) == 2
+    assert "resume it with the same --init-from" in capsys.readouterr().err
+    assert main(warm_args + ["--resume"]) == 0
+    capsys.readouterr()
+    # Another model cannot take these parameters: refused, naming the field.
+    assert main(warm_args[:7] + [str(tmp_path / "other")] + warm_args[8:] + ["--model", "depth=1"]) == 2
+    assert "--init-from" in (err := capsys.readouterr().err) and "depth" in err
+
     # No intact checkpoint left: a clear error, not a safetensors traceback.
     for step in (20, 40, 60):
         _cut_in_half(run / "checkpoints" / f"step_{step:08d}")

@@ -132,6 +132,19 @@ def latest_checkpoint(directory: str | Path) -> Path | None:
     return found[-1] if found else None
 
 
+def resolve_checkpoint(path) -> Path:
+    """A checkpoint folder (with meta.json), or a run folder whose checkpoints/ holds one (the latest)."""
+
+    path = Path(path)
+    if (path / "meta.json").exists():
+        return path
+    for folder in (path / "checkpoints", path):
+        latest = latest_checkpoint(folder)
+        if latest is not None:
+            return latest
+    raise FileNotFoundError(f"no checkpoint at {path} (expected meta.json there, or a run folder with checkpoints/)")
+
+
 def verify_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
     """The checkpoint's arrays, read and checked against the hash in meta.json.
 

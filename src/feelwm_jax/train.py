@@ -346,15 +346,32 @@ def _resume_point(ckpt_dir: Path, resume: bool, steps: int, source_desc: dict) -
     return existing
 
 
+def _initial_params(init_from: str | Path, cfg: Config, source_desc: dict, log: Callable[[str], None]):
+    """(params, description) of the checkpoint a fresh run starts from (``--init-from``); RunRefused when its
+    model differs from ``cfg``'s. A warm start: its optimizer state and step are not taken."""
+    try:
+        path = checkpoint.resolve_checkpoint(init_from)
+        params, _ = checkpoint.load_params(path, cfg.model)
+    except (FileNotFoundError, ValueError, checkpoint.DamagedCheckpointError) as err:
+        raise RunRefused(f"--init-from: {err}") from err
+    meta = checkpoint.read_meta(path)
+    changed = source_change(meta["extra"].get("source"), source_desc)
+    if changed:
+        log(f"note: {path} was trained on another data source ({changed})")
+    return params, {"checkpoint": str(path), "step": int(meta.get("step", -1))}
+
+
 def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bool = False,
-                 mesh: Mesh | None = None, log_every: int = 50, checkpoint_every: int = 500,
-                 eval_batches: int = 4, log: Callable[[str], None] = print) -> dict:
+                 init_from: str | Path | None = None, mesh: Mesh | None = None, log_every: int = 50,
+                 checkpoint_every: int = 500, eval_batches: int = 4, log: Callable[[str], None] = print) -> dict:
     """Train ``cfg`` on ``source`` (``data.sources.open_source``) for ``steps`` optimizer steps into the run
     folder ``out`` (checkpoints/, summary.json) and return the summary.
 
     With ``resume`` an interrupted run continues from its newest intact checkpoint, bit for bit; a folder
     holding another run (other step count, other data source, or checkpoints without ``resume``) raises
-    RunRefused. Held-out losses and the failure AUC are measured before and after. ``mesh``: data-parallel
+    RunRefused. ``init_from`` (a checkpoint or run folder) warm-starts a fresh run from its parameters with a
+    new optimizer state and schedule over ``steps``; resuming such a run needs the same ``init_from``.
+    Held-out losses and the failure AUC are measured before and after. ``mesh``: data-parallel
     over its ``data`` axis (``parallel.mesh_for``). A non-finite loss raises NonFiniteLossError, keeping the
     last good checkpoint.
     """
@@ -371,7 +388,17 @@ def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bo
     optimizer = make_optimizer(cfg.train, steps)
     state = init_train_state(jax.random.key(cfg.train.seed), cfg, optimizer)
     existing = _resume_point(ckpt_dir, resume, steps, source_desc)
+    warm = None
+    if init_from is not None:
+        params, warm = _initial_params(init_from, cfg, source_desc, log)
+        if existing is None:
+            state = state._replace(params=params, opt_state=optimizer.init(params))
+            log(f"warm start from {warm['checkpoint']} (its step {warm['step']}); new optimizer and schedule")
     if existing is not None:
+        stored_warm = checkpoint.read_meta(existing)["extra"].get("init_from")
+        if stored_warm != warm:
+            raise RunRefused(f"{existing} was started with --init-from {stored_warm and stored_warm['checkpoint']}; "
+                             f"resume it with the same --init-from")
         state, _ = checkpoint.load_checkpoint(existing, cfg, jax.eval_shape(lambda: state))
         log(f"resuming from {existing} at step {int(state.step)}")
     if mesh is not None:  # parameters and optimizer state live on every device
@@ -390,7 +417,7 @@ def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bo
     state, history = train_loop(
         state, train_step, source.iterate(int(state.step)), num_steps=steps, pos_weight=pos_weight,
         log_every=log_every, checkpoint_dir=ckpt_dir, checkpoint_every=checkpoint_every, config=cfg,
-        checkpoint_extra={"total_steps": steps, "source": source_desc}, log=log,
+        checkpoint_extra={"total_steps": steps, "source": source_desc, "init_from": warm}, log=log,
     )
     elapsed = time.perf_counter() - t0
     final = evaluate_held_out(eval_step, state.params, source, pos_weight, eval_batches, physical)
@@ -399,6 +426,7 @@ def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bo
         "variant": cfg.model.variant,
         "steps": int(state.step),
         "batch_size": cfg.train.batch_size,
+        "init_from": warm,
         "initial_loss": initial["loss"],
         "final_loss": final["loss"],
         **{k: v for k, v in final.items() if k.startswith("loss_") or k.startswith("failure_auc")},

@@ -47,7 +47,8 @@ def cmd_train(args) -> int:
     try:
         source = open_source(cfg, args.dataset)
         summary = train.run_training(
-            cfg, source, args.out, steps=args.steps, resume=args.resume, mesh=mesh, log_every=args.log_every,
+            cfg, source, args.out, steps=args.steps, resume=args.resume, init_from=args.init_from, mesh=mesh,
+            log_every=args.log_every,
             checkpoint_every=args.checkpoint_every, eval_batches=args.eval_batches,
             log=lambda s: print(s, flush=True))
     except (train.RunRefused, DatasetError) as err:
@@ -100,6 +101,9 @@ def register(add) -> None:
     t.add_argument("--checkpoint-every", type=int, default=500)
     t.add_argument("--eval-batches", type=int, default=4)
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    t.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="warm start: a fresh run from this checkpoint's (or run folder's latest) parameters, with a "
+                        "new optimizer and schedule over --steps (the model config must match)")
     t.add_argument("--devices", type=int, default=None, help="data-parallel: " + parallel.DEVICES_HELP)
     t.add_argument("--distributed", action="store_true", help=parallel.DISTRIBUTED_HELP)
     t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",

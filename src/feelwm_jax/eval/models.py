@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from feelwm_jax import checkpoint, encoders
+from feelwm_jax.checkpoint import resolve_checkpoint
 from feelwm_jax.config import ModelConfig
 from feelwm_jax.data.dataset import load_manifest
 
@@ -22,19 +23,6 @@ class LoadedModel:
     checkpoint: Path
     dataset: Path
     encoder_desc: dict
-
-
-def resolve_checkpoint(path) -> Path:
-    """A checkpoint folder (with meta.json), or a run folder whose checkpoints/ holds one (the latest)."""
-
-    path = Path(path)
-    if (path / "meta.json").exists():
-        return path
-    for folder in (path / "checkpoints", path):
-        latest = checkpoint.latest_checkpoint(folder)
-        if latest is not None:
-            return latest
-    raise FileNotFoundError(f"no checkpoint at {path} (expected meta.json there, or a run folder with checkpoints/)")
 
 
 def encoder_from_manifest(dataset: Path, manifest: dict):
