@@ -300,6 +300,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
         key = jax.random.key(cfg.seed + 2)
         true_sim, failed, tracking, turns, pred = [], [], [], [], {name: ([], []) for name in models}
+        where = []  # each scored state's (x, y, yaw) and the goal image it plans toward
         start = {}
         sweep = arc_rates(pcfg)
         arcs = jnp.broadcast_to(plan_mod.to_actions(sweep, pcfg), (cfg.worlds,) + sweep.shape[:-1] + (4,))
@@ -327,6 +328,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
                 log(f"[fidelity {r.route.name}] start state: {int(live.sum())} worlds "
                     f"({time.perf_counter() - t0:.0f} s)")
                 continue
+            pose, goal = (np.asarray(jax.device_get(x)) for x in (ls.poses[:, -1], ls.goal_index))
+            where += [[round(float(a), 3) for a in p] + [int(g)] for p, g in zip(pose[live], goal[live], strict=True)]
             true_sim.append(sim[live])
             failed.append(fail[live])
             tracking.append(gap[live][~fail[live]])
@@ -354,6 +357,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates, "driver": driver.name,
                              "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,
                              "failure_rate": float(fl.mean()) if fl.size else None,
-                             "physics_vs_kinematic_end_m": _mean(np.concatenate(tracking)), "models": per_model,
+                             "physics_vs_kinematic_end_m": _mean(np.concatenate(tracking)),
+                             "state_poses": where, "state_poses_fields": ["x", "y", "yaw", "goal_index"],
+                             "models": per_model,
                              "wall_s": round(time.perf_counter() - t0, 1)}
     return out
