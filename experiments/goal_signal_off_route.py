@@ -96,6 +96,9 @@ def main(argv=None) -> int:
     ap.add_argument("--every-s", type=float, default=2.0)
     ap.add_argument("--headings", type=int, default=25)
     ap.add_argument("--span-deg", type=float, default=90.0)
+    ap.add_argument("--row-sets", nargs="+", default=["all"],
+                    help="score only these rows of the patch grid (top row 0), each set a comma list, e.g. "
+                         "'all' '0,1' '2,3': which part of the view carries (or misleads) the signal")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if args.headings < 2 or args.every_s <= 0 or args.span_deg <= 0:
@@ -128,9 +131,13 @@ def main(argv=None) -> int:
         tokens = encode_views(encoder, rgb, depth).reshape(*swept.shape[:2], *goal_tokens.shape[1:])
         off = line_distance(poses[:, :2], goals["xy"])
         rows = {"states": int(len(poses)), "episodes": int(len(set(eps.tolist())))}
-        for o in args.objective:
-            sims = np.asarray(score[o](jnp.asarray(tokens), jnp.asarray(goal_tokens[gidx])))
-            rows[o] = summarize(offsets[np.argmax(sims, 1)], gidx, off)
+        grid = int(round(np.sqrt(tokens.shape[-2])))
+        for rs in args.row_sets:
+            keep = np.arange(tokens.shape[-2]) if rs == "all" else np.concatenate(
+                [np.arange(int(r) * grid, (int(r) + 1) * grid) for r in rs.split(",")])
+            for o in args.objective:
+                sims = np.asarray(score[o](jnp.asarray(tokens[..., keep, :]), jnp.asarray(goal_tokens[gidx][:, keep])))
+                rows[o if rs == "all" else f"{o} rows {rs}"] = summarize(offsets[np.argmax(sims, 1)], gidx, off)
         rows["wall_s"] = round(time.perf_counter() - t0, 1)
         result["methods"][method] = rows
         print(json.dumps({method: rows}), flush=True)
