@@ -52,11 +52,9 @@ def sweep_poses(poses, goal_xy, offsets_deg) -> tuple[np.ndarray, np.ndarray]:
 
 def line_distance(xy, goals_xy) -> np.ndarray:
     """Distance [S] of each point to the polyline through the goal positions."""
-    a, b = goals_xy[:-1], goals_xy[1:]
-    ab = b - a
-    t = np.clip(np.einsum("snk,nk->sn", xy[:, None] - a[None], ab) / np.sum(ab * ab, -1), 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(xy[:, None] - closest, axis=-1), 1)
+    from feelwm_jax.geometry import project_on_polyline
+
+    return project_on_polyline(np.asarray(goals_xy, np.float64), np.asarray(xy, np.float64))[2]
 
 
 OFF_LINE_BINS_M = (0.0, 0.5, 1.5, 3.0, np.inf)

@@ -346,19 +346,18 @@ def _resume_point(ckpt_dir: Path, resume: bool, steps: int, source_desc: dict) -
     return existing
 
 
-def _initial_params(init_from: str | Path, cfg: Config, source_desc: dict, log: Callable[[str], None]):
-    """(params, description) of the checkpoint a fresh run starts from (``--init-from``); RunRefused when its
-    model differs from ``cfg``'s. A warm start: its optimizer state and step are not taken."""
+def _warm_start(init_from: str | Path, source_desc: dict, log: Callable[[str], None]) -> dict:
+    """The checkpoint a run warm-starts from (``--init-from``), as recorded: {"checkpoint", "step"}; RunRefused
+    when there is none. Its optimizer state and step are not taken."""
     try:
         path = checkpoint.resolve_checkpoint(init_from)
-        params, _ = checkpoint.load_params(path, cfg.model)
-    except (FileNotFoundError, ValueError, checkpoint.DamagedCheckpointError) as err:
+        meta = checkpoint.read_meta(path)
+    except (FileNotFoundError, ValueError) as err:
         raise RunRefused(f"--init-from: {err}") from err
-    meta = checkpoint.read_meta(path)
     changed = source_change(meta["extra"].get("source"), source_desc)
     if changed:
         log(f"note: {path} was trained on another data source ({changed})")
-    return params, {"checkpoint": str(path), "step": int(meta.get("step", -1))}
+    return {"checkpoint": str(path), "step": int(meta.get("step", -1))}
 
 
 def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bool = False,
@@ -388,12 +387,14 @@ def run_training(cfg: Config, source, out: str | Path, *, steps: int, resume: bo
     optimizer = make_optimizer(cfg.train, steps)
     state = init_train_state(jax.random.key(cfg.train.seed), cfg, optimizer)
     existing = _resume_point(ckpt_dir, resume, steps, source_desc)
-    warm = None
-    if init_from is not None:
-        params, warm = _initial_params(init_from, cfg, source_desc, log)
-        if existing is None:
-            state = state._replace(params=params, opt_state=optimizer.init(params))
-            log(f"warm start from {warm['checkpoint']} (its step {warm['step']}); new optimizer and schedule")
+    warm = None if init_from is None else _warm_start(init_from, source_desc, log)
+    if warm is not None and existing is None:  # a resumed run has its own parameters
+        try:
+            params, _ = checkpoint.load_params(warm["checkpoint"], cfg.model)
+        except (ValueError, checkpoint.DamagedCheckpointError) as err:
+            raise RunRefused(f"--init-from: {err}") from err
+        state = state._replace(params=params, opt_state=optimizer.init(params))
+        log(f"warm start from {warm['checkpoint']} (its step {warm['step']}); new optimizer and schedule")
     if existing is not None:
         stored_warm = checkpoint.read_meta(existing)["extra"].get("init_from")
         if stored_warm != warm:
