@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from feelwm_jax import encoders
+from feelwm_jax.bench import goal_basin as gb
 from feelwm_jax.bench import goal_signal as gs
 from feelwm_jax.paths import envs_dir
 from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
@@ -19,6 +20,7 @@ from feelwm_jax.sim.views import ViewRenderer
 # 3 m ahead and the one that sees the landmark where the goal image does (the known answer).
 CFG = gs.GoalSignalConfig(point_spacing_m=1.0, perturbations=1, pose_noise_xy=0.0, pose_noise_yaw=0.0,
                           goal_distances_m=(3.0,), sweep_spacing_m=2.0)
+BASIN = gb.BasinConfig(offsets_m=(-2.0, 2.0), spacing_m=2.0, headings=13)
 
 
 def _lab(root, name, scenery):
@@ -48,8 +50,12 @@ def lab_results(tmp_path_factory):
     try:
         for name in ("lab_tower", "lab_plain"):
             env = RoughTerrainEnv(EnvConfig(world=name, start=f"line_{name}"), num_worlds=64)
-            views = gs.render_route_views(ViewRenderer(env, 64), load_route(f"line_{name}"), CFG)
+            renderer, route = ViewRenderer(env, 64), load_route(f"line_{name}")
+            views = gs.render_route_views(renderer, route, CFG)
             out[name] = gs.evaluate_encoder(enc, [views], CFG)[f"line_{name}"]
+            bviews = gb.render_basin_views(renderer, route, BASIN, CFG)
+            out[f"{name}_basin_views"] = bviews
+            out[f"{name}_basin"] = gb.evaluate_basin(enc, [bviews], "neg_l1")[f"line_{name}"]
     finally:
         mp.undo()
     return out
@@ -76,6 +82,28 @@ def test_a_featureless_scene_is_at_chance(lab_results):
     assert arc["within_one"] < arc["chance_within_one"] + 0.3
     assert arc["regret_m"] > 0.5 * arc["chance_regret_m"]
     assert lab_results["lab_plain"]["heading_sweep"]["within_15deg"] < 0.6
+
+
+def test_basin_views_are_rendered_where_the_geometry_puts_them(lab_results):
+    v = lab_results["lab_plain_basin_views"]
+    g = gb.basin_geometry(load_route_line(), BASIN, CFG)
+    np.testing.assert_allclose(v.starts, g["starts"])
+    assert v.sweep_rgb.shape[:3] == g["swept"].shape[:3] and v.end_rgb.shape[:3] == g["ends"].shape[:3]
+    assert v.goal_rgb.shape[0] == len(g["points"]) == 6  # line points 0, 2, ..., 10 m: the goal 5 m on fits
+    assert v.sweep_rgb.std() > 0  # real renders (sky, ground), not empty frames
+
+
+def test_a_featureless_scene_has_no_basin(lab_results):
+    """With nothing to see, off-line views cannot tell their headings or arcs apart: chance, not the targets."""
+    r = lab_results["lab_plain_basin"]
+    assert r["all"]["n"] == 12 and set(r) == {"-2m", "+2m", "all"}
+    assert r["all"]["heading"]["within_15deg"] < r["all"]["heading"]["chance_within_15deg"] + 0.3
+    assert r["all"]["arc_choice"]["within_one"] < r["all"]["arc_choice"]["chance_within_one"] + 0.4
+    assert not gb.meets_basin_targets({"plain": r})
+
+
+def load_route_line():
+    return np.array([[50.0, 60.0], [66.0, 60.0]])
 
 
 def test_the_default_encoder_on_the_forest_beats_its_shuffled_patch_control():

@@ -432,6 +432,9 @@ def _summary(row: dict) -> str:
         parts.append(f"{route} {a.get('within_one', float('nan')):.2f}/{a.get('regret_m', float('nan')):.2f}m "
                      f"sweep {h['within_15deg']:.2f} approach {ap.get('regret_m', float('nan')):.2f}m "
                      f"(chance {ap.get('chance_regret_m', float('nan')):.2f})")
+    for route, r in row.get("basin", {}).items():
+        parts.append(f"{route} basin " + " ".join(
+            f"{k} {b['heading']['within_15deg']:.2f}/{b['arc_choice']['within_one']:.2f}" for k, b in r.items()))
     return f"{row['encoder']} {row['grid']}x{row['grid']}x{row['dim']} {row['objective']}: " + ", ".join(parts)
 
 
@@ -449,20 +452,24 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
                       objectives=(plan_mod.PlannerConfig.goal_objective,),
                       routes=("park", "forest", "hill"), cfg: GoalSignalConfig | None = None, eval_seed: int = 0,
                       fit_seeds=(1, 2), fit_repeats: int = 1, conv_weights=None, dinov2_weights=None,
-                      env_cfg=None, log=say) -> dict:
+                      env_cfg=None, basin=None, log=say) -> dict:
     """Arc choice, heading sweep and shuffled-patch control of every (encoder, grid, objective) on the
     routes of terrain seed ``eval_seed`` (module docstring); fitted PCAs are fitted on views of
-    ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder)."""
+    ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder). With
+    ``basin`` (a ``goal_basin.BasinConfig``) also the off-line basin of every row."""
     import tempfile
+
+    from feelwm_jax.bench import goal_basin  # it builds on this module's geometry and scoring
 
     cfg = cfg or GoalSignalConfig.from_planner(plan_mod.PlannerConfig())
     env_cfg = dataclasses.replace(env_cfg or EnvConfig(), terrain_seed=eval_seed)
     t0 = time.perf_counter()
     renderer = ViewRenderer(RoughTerrainEnv(env_cfg, num_worlds=128), 128)
     views = [render_route_views(renderer, as_route(r), cfg) for r in routes]
+    bviews = [goal_basin.render_basin_views(renderer, as_route(r), basin, cfg) for r in routes] if basin else []
     render_s = time.perf_counter() - t0
     log(f"[goal-signal] rendered {sum(v.end_rgb[..., 0, 0, 0].size + v.sweep_rgb[..., 0, 0, 0].size for v in views)} "
-        f"views on terrain seed {eval_seed} in {render_s:.0f} s")
+        f"views{' and the basin views' if basin else ''} on terrain seed {eval_seed} in {render_s:.0f} s")
     fit_views = None
     if any(n in ("patch_pca", "patch_pca_white") for n in encoder_names):
         fit_views = training_views(fit_seeds, fit_repeats, routes, env_cfg, log=log)
@@ -488,7 +495,11 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
                     result = evaluate_encoder(enc, views, cfg, objective)
                     row = {"encoder": name, "grid": grid, "dim": enc.spec.token_dim, "objective": objective,
                            "weights": enc.spec.weights, "frames_per_s": round(rate, 1), "routes": result,
-                           "meets_targets": meets_targets(result), "eval_s": round(time.perf_counter() - t1, 1)}
+                           "meets_targets": meets_targets(result)}
+                    if basin:
+                        row["basin"] = goal_basin.evaluate_basin(enc, bviews, objective)
+                        row["meets_basin_targets"] = goal_basin.meets_basin_targets(row["basin"])
+                    row["eval_s"] = round(time.perf_counter() - t1, 1)
                     rows.append(row)
                     log(f"[goal-signal] {_summary(row)}")
     if dinov2_weights:
@@ -508,18 +519,22 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
             "camera": {"size": list(env_cfg.camera_size), "mount": env_cfg.camera_mount},
             "poses": {v.route: int(len(v.poses)) for v in views},
             "render_s": round(render_s, 1), "rows": rows, "skipped": skipped,
+            "basin": dataclasses.asdict(basin) if basin else None,
             "meeting_targets": [f"{r['encoder']} {r['grid']}x{r['grid']} {r['objective']}" for r in rows
                                 if r["meets_targets"]]}
 
 
 def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "forest", "hill"), conv_cfg=None,
-                       fit_cfg=None, env_cfg=None, approach: bool = False, log=say) -> dict:
+                       fit_cfg=None, env_cfg=None, approach: bool = False, basin: bool = False, log=say) -> dict:
     """Render ranking groups on ``seeds``, train ``patch_conv`` on them and save it to ``out`` with how it
     was made (seeds, world spec hash, steps, final loss) in the file's metadata; returns that summary.
-    ``approach``: every other step trains on approach groups (speed x yaw-rate arcs) instead of arc groups
-    (the shipped encoder: False)."""
+    Steps cycle through the arc groups and, with ``approach``, approach groups (speed x yaw-rate arcs) and,
+    with ``basin``, the arcs from poses up to 3 m beside the line (``goal_basin``) (the shipped encoder:
+    neither)."""
     import hashlib
     import json
+
+    from feelwm_jax.bench import goal_basin  # it builds on this module
 
     conv_cfg, fit_cfg = conv_cfg or conv.ConvConfig(), fit_cfg or conv.FitConfig()
     env_cfg = env_cfg or EnvConfig()
@@ -530,21 +545,24 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     arcs = RankingGroups.from_views(views, "arcs")
     groups = RankingGroups.from_views(views, "approach") if approach else None
     del views
+    side = goal_basin.ranking_groups(goal_basin.training_basin_views(seeds, repeats, routes, env_cfg, log=log)) \
+        if basin else None
     render_s = time.perf_counter() - t0
     extra = f" and {len(groups)} approach groups of {groups.distances.shape[1]}" if approach else ""
+    extra += f" and {len(side)} off-line (basin) groups" if basin else ""
     log(f"[fit-encoder] {len(arcs)} arc groups of {arcs.distances.shape[1]} candidates{extra} from terrain seeds "
         f"{list(seeds)} in {render_s:.0f} s; training {fit_cfg.steps} steps")
-    sample = arcs.sampler(fit_cfg.batch, fit_cfg.seed)
-    if approach:  # steps alternate: where to turn (arcs), how far to drive (approach)
-        samplers = (sample, groups.sampler(fit_cfg.batch, fit_cfg.seed + 1))
-        sample = lambda i: samplers[i % 2](i // 2)
+    # Steps cycle: where to turn (arcs), how far to drive (approach), how to get back to the line (basin).
+    samplers = [g.sampler(fit_cfg.batch, fit_cfg.seed + k) for k, g in enumerate([arcs, groups, side]) if g is not None]
+    sample = lambda i: samplers[i % len(samplers)](i // len(samplers))
     params, losses = conv.fit(sample, conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
     meta = {"terrain_seeds": [int(s) for s in seeds], "repeats": repeats, "routes": list(routes),
             "world": env_cfg.world,
             "world_spec_sha256": hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest(),
             "camera_mount": env_cfg.camera_mount, "groups": len(arcs),
-            "approach_groups": len(groups) if approach else 0, "fit": dataclasses.asdict(fit_cfg),
+            "approach_groups": len(groups) if approach else 0, "basin_groups": len(side) if basin else 0,
+            "fit": dataclasses.asdict(fit_cfg),
             "final_loss": float(np.mean(losses[-fit_cfg.log_every:])), "render_s": round(render_s, 1),
             "train_s": round(time.perf_counter() - t0 - render_s, 1)}
     conv.save(out, params, conv_cfg, meta)
