@@ -24,7 +24,7 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     from feelwm_jax.cli import UserError
-    from feelwm_jax.cli.eval import add_protocol_args, routes_for, worlds_mesh
+    from feelwm_jax.cli.eval import add_protocol_args, routes_for, start_noise, worlds_mesh
     from feelwm_jax.config import PRESETS
     from feelwm_jax.eval import pipeline
     from feelwm_jax.eval.closed_loop import LoopConfig
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         return 2
     try:
         mesh = worlds_mesh(args)  # first: --distributed initializes JAX's multi-process runtime
-        routes = routes_for(args.routes, args.until_goal)
+        routes = routes_for(args.routes, args.until_goal, args.from_goal)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     results = pipeline.evaluate_routes(methods, params, encoder, stats, routes, args.episodes, args.out, pcfg,
                                        loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                                        goals_dir=args.goals_dir, title="Closed-loop navigation (Table 2)",
-                                       notes=notes, time_limit_s=args.time_limit, mesh=mesh)
+                                       notes=notes, time_limit_s=args.time_limit, mesh=mesh,
+                                       **start_noise(args))
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "wall_s": round(time.perf_counter() - t0),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))

@@ -26,7 +26,7 @@ from pathlib import Path
 def main(argv=None) -> int:
     from feelwm_jax import encoders
     from feelwm_jax.cli import UserError
-    from feelwm_jax.cli.eval import add_protocol_args, routes_for, worlds_mesh
+    from feelwm_jax.cli.eval import add_protocol_args, routes_for, start_noise, worlds_mesh
     from feelwm_jax.config import PRESETS, get_preset
     from feelwm_jax.data import collect as collect_mod
     from feelwm_jax.data.dataset import build_dataset
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     try:
         mesh = worlds_mesh(args)
-        routes = routes_for(args.smooth + args.rough, args.until_goal)
+        routes = routes_for(args.smooth + args.rough, args.until_goal, args.from_goal)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
                                        out / "report", pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                                        goals_dir=args.goals_dir, title="Legged closed-loop navigation",
                                        notes=notes, time_limit_s=args.time_limit, mesh=mesh,
-                                       env_cfg=EnvConfig(robot="anymal"))
+                                       env_cfg=EnvConfig(robot="anymal"), **start_noise(args))
     table = {r.route: {m: {k: a[k]["mean"] for k in ("success", "rollover", "fall", "progress", "yaw_vibration")
                            if k in a} for m, a in r.aggregate.items()} for r in results}
     print(json.dumps({"report": str(out / "report" / "report.md"), "wall_s": round(time.perf_counter() - t0),

@@ -55,7 +55,8 @@ def evaluated(tmp_path_factory):
     out = tmp / "report"
     rc = cli.main(["eval", "closed-loop", "--ckpt", str(run), "--route", "park", "--episodes", "2",
                    "--candidates", "8", "--iterations", "1", "--lambda-fail", "1", "0", "--time-limit", "0.6",
-                   "--goal-objective", "neg_l2", "--out", str(out), "--goals-dir", str(tmp / "goals")])
+                   "--goal-objective", "neg_l2", "--start-lateral", "1.0", "--start-yaw", "0.2", "--out", str(out),
+                   "--goals-dir", str(tmp / "goals")])
     return rc, out, run, ds
 
 
@@ -144,7 +145,13 @@ def test_every_method_and_metric_is_reported(evaluated):
 def test_episodes_are_paired_across_methods(evaluated):
     _, out, _, _ = evaluated
     eps = json.loads((out / "metrics.json").read_text())["routes"][0]["per_episode"]
-    starts = start_poses(load_route("park"), 2, 0, 0.3, 0.1)
+    starts = start_poses(load_route("park"), 2, 0, 1.0, 0.2)  # --start-lateral 1 --start-yaw 0.2
     for e in eps:
         np.testing.assert_allclose(e["start_pose"], starts[e["episode"]], atol=1e-6)
     assert not np.allclose(starts[0], starts[1])
+
+
+def test_bad_start_noise_is_refused(tmp_path, capsys):
+    assert cli.main(["eval", "closed-loop", "--controllers", "reference", "--route", "park", "--start-lateral", "-1",
+                     "--out", str(tmp_path / "r")]) == 2
+    assert "--start-lateral must be >= 0" in capsys.readouterr().err

@@ -153,3 +153,17 @@ def test_route_section_ends_at_a_goal_with_a_scaled_time_limit():
 
     w = with_routes(build_world(), cut)
     assert cut.name in w.routes and set(build_world().routes) < set(w.routes) and w.xml == build_world().xml
+
+
+def test_route_part_from_a_goal_starts_there_and_follows_the_rest_of_the_line():
+    park = R.load_route("park")
+    part = R.from_goal(park, 2)
+    assert part.name == "park-from-goal2" and part.goals == park.goals[2:]
+    assert part.reference[0] == park.goals[2] and part.reference[-1] == park.reference[-1]
+    assert set(part.reference[1:]) <= set(park.reference)  # the rest of the line, joined from the goal
+    assert all(np.hypot(x - 19.0, y - 14.0) > 0.5 for x, y in part.reference[1:])
+    assert abs(part.start_pose[2] - np.arctan2(2.0, 10.0)) < 0.05  # facing along the last segment
+    assert part.time_limit_s == np.ceil(park.time_limit_s * part.length / park.length) and part.length < 10.5
+    for bad in (0, len(park.goals) - 1):
+        with pytest.raises(ValueError, match="route part"):
+            R.from_goal(park, bad)

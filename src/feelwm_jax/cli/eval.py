@@ -15,6 +15,7 @@ import numpy as np
 
 from feelwm_jax import encoders, parallel, plan, similarity
 from feelwm_jax.bench import closed_loop as closed_loop_bench
+from feelwm_jax.bench.goal_basin import BasinConfig
 from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
 from feelwm_jax.cli import UserError
 from feelwm_jax.config import PRESETS, get_preset
@@ -30,7 +31,7 @@ from feelwm_jax.eval.pipeline import CONTROLLER_BY_KIND, evaluate_routes, planne
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
 from feelwm_jax.schema import robot_schema
 from feelwm_jax.sim.env import EnvConfig
-from feelwm_jax.sim.routes import load_route, section
+from feelwm_jax.sim.routes import from_goal, load_route, section
 from feelwm_jax.sim.world import ROBOTS
 
 
@@ -80,10 +81,11 @@ def cmd_eval_closed_loop(args) -> int:
         except ValueError as e:
             raise UserError(str(e)) from e
     results = evaluate_routes(methods, tuple(params), encoder, stats,
-                              routes_for(args.route, args.until_goal),
+                              routes_for(args.route, args.until_goal, args.from_goal),
                               args.episodes, args.out, pcfg, loop, seed=args.seed, goal_spacing_m=args.goal_spacing,
                               goals_dir=args.goals_dir, notes=notes,
-                              time_limit_s=args.time_limit, mesh=mesh, env_cfg=EnvConfig(robot=args.robot))
+                              time_limit_s=args.time_limit, mesh=mesh, env_cfg=EnvConfig(robot=args.robot),
+                              **start_noise(args))
     print(json.dumps({"out": args.out, "report": str(Path(args.out) / "report.md"),
                       "success": {r.route: {m: a["success"]["mean"] for m, a in r.aggregate.items()}
                                   for r in results}}))
@@ -185,6 +187,7 @@ def cmd_bench_goal_signal(args) -> int:
                                cfg, eval_seed=args.terrain_seed, fit_seeds=tuple(args.fit_seeds),
                                conv_weights=args.conv_weights, dinov2_weights=args.dinov2_weights,
                                env_cfg=EnvConfig(camera_mount=args.camera_mount),
+                               basin=None if args.no_basin else BasinConfig(offsets_m=tuple(args.basin_offsets)),
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     text = json.dumps(result, indent=None if args.json else 2)
     if args.out:
@@ -211,17 +214,19 @@ def cmd_fit_encoder(args) -> int:
     fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
     out = args.out or encoders.default_conv_weights()
     summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg,
-                                 approach=args.approach)
+                                 approach=args.approach, basin=args.basin)
     print(json.dumps(summary))
     return 0
 
 
-def routes_for(names, until_goal: int | None):
-    """Routes by name, or their sections up to route goal ``until_goal``."""
+def routes_for(names, until_goal: int | None, start_goal: int | None = None):
+    """Routes by name, or their parts from route goal ``start_goal`` and / or up to route goal ``until_goal``."""
 
     try:
         routes = [load_route(n) for n in names]
-        return routes if until_goal is None else [section(r, until_goal) for r in routes]
+        if until_goal is not None:
+            routes = [section(r, until_goal) for r in routes]
+        return routes if start_goal is None else [from_goal(r, start_goal) for r in routes]
     except ValueError as e:  # SpecError is a ValueError
         raise UserError(str(e)) from e
 
@@ -251,9 +256,22 @@ def add_protocol_args(p, candidates: int, iterations: int, episodes: int) -> Non
     p.add_argument("--time-limit", type=float, default=None, help="s: override the routes' time limits")
     p.add_argument("--until-goal", type=int, default=None, help="drive each route only up to this route goal "
                    "(routes.section: its reference line and goals up to there, time limit scaled by length)")
+    p.add_argument("--from-goal", type=int, default=None, help="drive each route only from this route goal on "
+                   "(routes.from_goal; with --start-lateral: the rest of the route from beside that goal)")
+    p.add_argument("--start-lateral", type=float, default=0.3, help="m: episodes start up to this beside the "
+                   "route start (seeded uniform, the same for every method)")
+    p.add_argument("--start-yaw", type=float, default=0.1, help="rad: ... and turned by up to this")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--devices", type=int, default=None, help="split the worlds over devices: " + DEVICES_HELP)
     p.add_argument("--distributed", action="store_true", help=DISTRIBUTED_HELP)
+
+
+def start_noise(args) -> dict:
+    """``evaluate_routes``'s start-noise arguments from ``--start-lateral`` / ``--start-yaw``, checked."""
+    if args.start_lateral < 0 or not 0 <= args.start_yaw <= math.pi:
+        raise UserError(f"--start-lateral must be >= 0 and --start-yaw in [0, pi], got {args.start_lateral}, "
+                        f"{args.start_yaw}")
+    return {"start_lateral_m": args.start_lateral, "start_yaw_rad": args.start_yaw}
 
 
 def worlds_mesh(args):
@@ -365,6 +383,9 @@ def _register_bench_goal_signal(add) -> None:
     b.add_argument("--conv-weights", default=None, help="a trained patch_conv (default: envs/encoders)")
     b.add_argument("--camera-mount", choices=["gimbal", "fixed"], default="gimbal")
     b.add_argument("--dinov2-weights", default=None, help="also DINOv2 from this local file (224 px renders: slow)")
+    b.add_argument("--basin-offsets", type=float, nargs="+", default=list(BasinConfig.offsets_m),
+                   help="m sideways from the line (left positive) of the off-line basin measurement")
+    b.add_argument("--no-basin", action="store_true", help="skip the off-line basin measurement")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.add_argument("--json", action="store_true", help="one-line JSON")
@@ -386,6 +407,8 @@ def _register_fit_encoder(add) -> None:
     f.add_argument("--approach", action="store_true",
                    help="also train on approach groups (speed x yaw-rate arcs), alternating with the arc groups: "
                         "halves the approach regret, costs arc choice and heading sweep (README)")
+    f.add_argument("--basin", action="store_true",
+                   help="also train on arcs from poses up to 3 m beside the line (the off-line basin's groups)")
     f.set_defaults(func=cmd_fit_encoder)
 
 

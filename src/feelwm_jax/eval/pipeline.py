@@ -151,10 +151,12 @@ def shared_encoder(models, robot: str = "husky"):
 def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: int, out,
                     planner_cfg: plan_mod.PlannerConfig, loop_cfg: LoopConfig | None = None, seed: int = 0,
                     goal_spacing_m: float = GOAL_SPACING_M, goals_dir=None, title: str = "Closed-loop navigation",
-                    notes=(), time_limit_s: float | None = None, mesh=None, env_cfg=None, log=say):
+                    notes=(), time_limit_s: float | None = None, mesh=None, env_cfg=None,
+                    start_lateral_m: float = 0.3, start_yaw_rad: float = 0.1, log=say):
     """Run every method on every route and write the report folder ``out``; returns the RouteResults.
     ``mesh``: split each route's worlds over its devices (``episodes.run_route``); ``env_cfg``: the world
-    and robot (default: ``EnvConfig()``, the Husky)."""
+    and robot (default: ``EnvConfig()``, the Husky); episodes start up to ``start_lateral_m`` beside the
+    route start and turned by up to ``start_yaw_rad`` (``episodes.start_poses``)."""
 
     routes = [as_route(r) for r in routes]
     out = Path(out)
@@ -163,7 +165,8 @@ def evaluate_routes(methods, params, encoder, proprio_stats, routes, episodes: i
     results = []
     for r in routes:
         res = run_route(r, methods, params, encoder, proprio_stats, goals[r.name], episodes, planner_cfg, loop_cfg,
-                        seed=seed, time_limit_s=time_limit_s, mesh=mesh, env_cfg=env_cfg, log=log)
+                        seed=seed, start_lateral_m=start_lateral_m, start_yaw_rad=start_yaw_rad,
+                        time_limit_s=time_limit_s, mesh=mesh, env_cfg=env_cfg, log=log)
         results.append(res)
         # Written after every route, so a crash later keeps what was measured.
         write_report(out, results, build_world().terrain, title=title, notes=list(notes))

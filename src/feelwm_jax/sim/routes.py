@@ -60,6 +60,24 @@ def section(route: Route, goal_index: int) -> Route:
     return dataclasses.replace(cut, time_limit_s=limit)
 
 
+def from_goal(route: Route, goal_index: int) -> Route:
+    """The route's last part, starting at goal ``goal_index`` (> 0, before the last): its goals from that one
+    on, the reference line from that goal (joined to the line past its closest point; vertices within 0.5 m
+    of it dropped, so the start heading follows the line), and the time limit scaled by length. What a
+    robot that reached that goal has left to drive: e.g. the last segment from poses beside its start."""
+    if not 0 < goal_index < len(route.goals) - 1:
+        raise ValueError(f"route {route.name} has goals 0..{len(route.goals) - 1}; a route part starts at goal 1 .. "
+                         f"{len(route.goals) - 2}, got {goal_index}")
+    start = np.asarray(route.goals[goal_index])
+    ref = np.asarray(route.reference)
+    k = int(project_on_polyline(ref, start)[1])
+    rest = [p for p in ref[k + 1:] if np.linalg.norm(p - start) > 0.5] or [ref[-1]]
+    cut = Route(f"{route.name}-from-goal{goal_index}", route.world, route.region, route.goals[goal_index:],
+                (tuple(start.tolist()), *(tuple(p.tolist()) for p in rest)), route.time_limit_s, route.path)
+    limit = float(np.ceil(route.time_limit_s * cut.length / route.length))
+    return dataclasses.replace(cut, time_limit_s=limit)
+
+
 def as_route(route) -> Route:
     """A Route as given, or loaded by name or path."""
     return route if isinstance(route, Route) else load_route(route)
