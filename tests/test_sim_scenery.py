@@ -145,3 +145,16 @@ def test_reference_corners_are_rounded_and_still_avoid_the_hazards(spec):
     # The arc of radius 1 about (3, 1): every rounded point is 1 m from it.
     corner = round_[(round_[:, 0] > 3.0) & (round_[:, 1] < 1.0)]
     np.testing.assert_allclose(np.linalg.norm(corner - [3.0, 1.0], axis=1), 1.0, atol=1e-3)
+
+
+def test_rocks_lie_beside_the_routes_and_leave_the_other_elements_where_they_were(spec):
+    """The optional ``rocks`` element: stone boulders between keep_clear and max_distance of the route lines
+    (measured: they did not widen the off-line basin, README); adding it moves no other scenery geom."""
+    with_rocks = copy.deepcopy(spec)
+    with_rocks["scenery"]["rocks"] = {"count": 40, "radius": [0.25, 0.5], "keep_clear": 1.5, "max_distance": 4.0}
+    a, b = T.generate(spec, 0), T.generate(with_rocks, 0)
+    stones = [g for g in b.scenery if g.material == "stone" and g not in a.scenery]
+    assert set(a.scenery) <= set(b.scenery) and len(b.scenery) - len(a.scenery) == len(stones) >= 40
+    lines = [np.asarray(line) for line in R.all_route_lines("offroad")]
+    dist = [min(R.project_on_polyline(line, np.asarray(g.pos[:2]))[2] for line in lines) for g in stones]
+    assert 1.5 - 1.0 < min(dist) and max(dist) < 4.0 + 1.0  # a boulder's smaller blobs scatter ~0.5 r around it

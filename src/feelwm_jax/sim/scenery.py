@@ -9,9 +9,10 @@ the world spec's ``scenery`` block and the terrain seed:
   bumps, a snow-capped peak): it is at infinity, so it tells heading and nothing else, and costs the
   renderer one texture lookup per sky pixel;
 * **visual-only geoms** (``contype = conaffinity = 0``, geom group 2): canopies on every collision trunk,
-  background trees away from the routes, bushes near them, tree lines, hills and buildings around the
-  map. They give near parallax (position) and far landmarks
-  (heading);
+  background trees away from the routes, bushes and grey boulders near them, tree lines, hills and
+  buildings around the map. They give near parallax (position) and far landmarks (heading): a goal image
+  seen from a few metres to the side differs in its near objects, not only in its heading (the off-line
+  basin, ``bench.goal_basin``);
 * the **ground colour** under the hazard painting: metre-scale shade patches of lush and dry grass, bare
   dirt patches, a worn trail along each route's reference line and grass tufts (painted, not geoms: at
   64 px a tuft is a pixel or two, and every geom costs render time), so that position shows in the view.
@@ -43,6 +44,7 @@ SCHEMA: dict[str, dict[str, int | None]] = {
     "canopies": {"radius": 2, "height": 2},
     "background_trees": {"count": None, "keep_clear": None, "height": 2, "canopy_radius": 2},
     "bushes": {"count": None, "radius": 2, "keep_clear": None, "max_distance": None},
+    "rocks": {"count": None, "radius": 2, "keep_clear": None, "max_distance": None},
     "tree_lines": {"start": 2, "end": 2, "spacing": None, "height": 2, "canopy_radius": 2, "gaps": None},
     "buildings": {"pos": 2},
 }
@@ -163,7 +165,7 @@ def generate_geoms(spec: dict, rng, ground, extent, lines: list[np.ndarray], tru
     x0, x1, y0, y1 = extent
     geoms: list[VisualGeom] = []
     # One child stream per element: adding, removing or resizing one leaves the others where they were.
-    streams = dict(zip(("canopies", "background_trees", "bushes", "tree_lines"), rng.spawn(4), strict=True))
+    streams = dict(zip(("canopies", "background_trees", "bushes", "tree_lines", "rocks"), rng.spawn(5), strict=True))
     if "canopies" in spec:
         geoms += canopies(streams["canopies"], trunks, spec["canopies"])
     if "background_trees" in spec:
@@ -186,6 +188,8 @@ def generate_geoms(spec: dict, rng, ground, extent, lines: list[np.ndarray], tru
                 geoms.append(VisualGeom("ellipsoid", (x + off[0], y + off[1], ground(x, y) + 0.25 * rr),
                                         (rr, rr * rng.uniform(0.8, 1.2), rr * 0.75), _jitter(rng, shade, 0.12),
                                         material="leaf"))
+    if "rocks" in spec:
+        geoms += rocks(streams["rocks"], spec["rocks"], ground, extent, lines)
     rng = streams["tree_lines"]
     for tl in spec.get("tree_lines", ()):
         a, b = np.asarray(tl["start"], float), np.asarray(tl["end"], float)
@@ -200,6 +204,30 @@ def generate_geoms(spec: dict, rng, ground, extent, lines: list[np.ndarray], tru
     for b in spec.get("buildings", ()):
         geoms += building(b)
     return geoms
+
+
+ROCK_SHADES = ((0.62, 0.61, 0.58), (0.48, 0.47, 0.46), (0.70, 0.66, 0.58), (0.38, 0.37, 0.38))
+
+
+def rocks(rng, spec, ground, extent, lines) -> list[VisualGeom]:
+    """Grey boulders (one to three flattened, tilted ellipsoids each, partly sunk) between ``keep_clear`` and
+    ``max_distance`` m from the route lines: high-contrast near objects against the grass, so the view
+    tells where along and beside the line the camera stands."""
+    x0, x1, y0, y1 = extent
+    pts = _scatter(rng, int(spec["count"]), (x0 + 0.5, x1 - 0.5, y0 + 0.5, y1 - 0.5), lines, spec["keep_clear"],
+                   spacing=1.0, near=(lines, spec["max_distance"]))
+    out = []
+    for x, y in pts:
+        r = rng.uniform(*spec["radius"])
+        shade = ROCK_SHADES[int(rng.integers(len(ROCK_SHADES)))]
+        for k in range(int(rng.integers(1, 4))):
+            rr = r * (1.0 if k == 0 else rng.uniform(0.45, 0.7))
+            off = rng.normal(0, 0.5 * r, 2) if k else np.zeros(2)
+            out.append(VisualGeom("ellipsoid", (x + off[0], y + off[1], ground(x, y) + 0.15 * rr),
+                                  (rr, rr * rng.uniform(0.7, 1.0), rr * rng.uniform(0.55, 0.8)),
+                                  _jitter(rng, shade, 0.1), (float(rng.uniform(-12, 12)), float(rng.uniform(-12, 12)),
+                                                             float(rng.uniform(0, 180))), material="stone"))
+    return out
 
 
 def building(b: dict) -> list[VisualGeom]:
