@@ -156,6 +156,21 @@ def evaluate_basin(encoder, views: list[BasinViews], objective: str = "cosine") 
                                    encode_views(encoder, v.goal_rgb, v.goal_depth), objective) for v in views}
 
 
+@dataclass
+class BasinBench:
+    """The basin as part of ``goal_signal.bench_goal_signal``: views rendered once, scored per encoder."""
+
+    cfg: BasinConfig
+    views: list = dataclasses.field(default_factory=list)
+
+    def render(self, renderer, routes, gcfg: GoalSignalConfig) -> None:
+        self.views = [render_basin_views(renderer, as_route(r), self.cfg, gcfg) for r in routes]
+
+    def evaluate(self, encoder, objective: str) -> dict:
+        result = evaluate_basin(encoder, self.views, objective)
+        return {"basin": result, "meets_basin_targets": meets_basin_targets(result)}
+
+
 def meets_basin_targets(routes: dict) -> bool:
     """Every route's every offset within the targets (module docstring)."""
     return all(r["heading"]["within_15deg"] >= TARGETS["within_15deg"]

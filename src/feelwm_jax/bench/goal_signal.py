@@ -456,17 +456,16 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
     """Arc choice, heading sweep and shuffled-patch control of every (encoder, grid, objective) on the
     routes of terrain seed ``eval_seed`` (module docstring); fitted PCAs are fitted on views of
     ``fit_seeds``. ``patch_conv`` is judged at its file's grid (default: the shipped encoder). With
-    ``basin`` (a ``goal_basin.BasinConfig``) also the off-line basin of every row."""
+    ``basin`` (a ``goal_basin.BasinBench``: it builds on this module) also the off-line basin of every row."""
     import tempfile
-
-    from feelwm_jax.bench import goal_basin  # it builds on this module's geometry and scoring
 
     cfg = cfg or GoalSignalConfig.from_planner(plan_mod.PlannerConfig())
     env_cfg = dataclasses.replace(env_cfg or EnvConfig(), terrain_seed=eval_seed)
     t0 = time.perf_counter()
     renderer = ViewRenderer(RoughTerrainEnv(env_cfg, num_worlds=128), 128)
     views = [render_route_views(renderer, as_route(r), cfg) for r in routes]
-    bviews = [goal_basin.render_basin_views(renderer, as_route(r), basin, cfg) for r in routes] if basin else []
+    if basin:
+        basin.render(renderer, routes, cfg)
     render_s = time.perf_counter() - t0
     log(f"[goal-signal] rendered {sum(v.end_rgb[..., 0, 0, 0].size + v.sweep_rgb[..., 0, 0, 0].size for v in views)} "
         f"views{' and the basin views' if basin else ''} on terrain seed {eval_seed} in {render_s:.0f} s")
@@ -497,8 +496,7 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
                            "weights": enc.spec.weights, "frames_per_s": round(rate, 1), "routes": result,
                            "meets_targets": meets_targets(result)}
                     if basin:
-                        row["basin"] = goal_basin.evaluate_basin(enc, bviews, objective)
-                        row["meets_basin_targets"] = goal_basin.meets_basin_targets(row["basin"])
+                        row.update(basin.evaluate(enc, objective))
                     row["eval_s"] = round(time.perf_counter() - t1, 1)
                     rows.append(row)
                     log(f"[goal-signal] {_summary(row)}")
@@ -519,22 +517,20 @@ def bench_goal_signal(encoder_names=("patch_conv", "patch_dct", "patch_pool", "p
             "camera": {"size": list(env_cfg.camera_size), "mount": env_cfg.camera_mount},
             "poses": {v.route: int(len(v.poses)) for v in views},
             "render_s": round(render_s, 1), "rows": rows, "skipped": skipped,
-            "basin": dataclasses.asdict(basin) if basin else None,
+            "basin": dataclasses.asdict(basin.cfg) if basin else None,
             "meeting_targets": [f"{r['encoder']} {r['grid']}x{r['grid']} {r['objective']}" for r in rows
                                 if r["meets_targets"]]}
 
 
 def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "forest", "hill"), conv_cfg=None,
-                       fit_cfg=None, env_cfg=None, approach: bool = False, basin: bool = False, log=say) -> dict:
+                       fit_cfg=None, env_cfg=None, approach: bool = False, basin_groups=None, log=say) -> dict:
     """Render ranking groups on ``seeds``, train ``patch_conv`` on them and save it to ``out`` with how it
     was made (seeds, world spec hash, steps, final loss) in the file's metadata; returns that summary.
     Steps cycle through the arc groups and, with ``approach``, approach groups (speed x yaw-rate arcs) and,
-    with ``basin``, the arcs from poses up to 3 m beside the line (``goal_basin``) (the shipped encoder:
-    neither)."""
+    with ``basin_groups`` (``RankingGroups``, e.g. ``goal_basin.ranking_groups``), the arcs from poses beside
+    the line (the shipped encoder: neither)."""
     import hashlib
     import json
-
-    from feelwm_jax.bench import goal_basin  # it builds on this module
 
     conv_cfg, fit_cfg = conv_cfg or conv.ConvConfig(), fit_cfg or conv.FitConfig()
     env_cfg = env_cfg or EnvConfig()
@@ -545,8 +541,7 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     arcs = RankingGroups.from_views(views, "arcs")
     groups = RankingGroups.from_views(views, "approach") if approach else None
     del views
-    side = goal_basin.ranking_groups(goal_basin.training_basin_views(seeds, repeats, routes, env_cfg, log=log)) \
-        if basin else None
+    side, basin = basin_groups, basin_groups is not None
     render_s = time.perf_counter() - t0
     extra = f" and {len(groups)} approach groups of {groups.distances.shape[1]}" if approach else ""
     extra += f" and {len(side)} off-line (basin) groups" if basin else ""

@@ -15,7 +15,8 @@ import numpy as np
 
 from feelwm_jax import encoders, parallel, plan, similarity
 from feelwm_jax.bench import closed_loop as closed_loop_bench
-from feelwm_jax.bench.goal_basin import BasinConfig
+from feelwm_jax.bench import goal_basin
+from feelwm_jax.bench.goal_basin import BasinBench, BasinConfig
 from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
 from feelwm_jax.cli import UserError
 from feelwm_jax.config import PRESETS, get_preset
@@ -187,7 +188,7 @@ def cmd_bench_goal_signal(args) -> int:
                                cfg, eval_seed=args.terrain_seed, fit_seeds=tuple(args.fit_seeds),
                                conv_weights=args.conv_weights, dinov2_weights=args.dinov2_weights,
                                env_cfg=EnvConfig(camera_mount=args.camera_mount),
-                               basin=None if args.no_basin else BasinConfig(offsets_m=tuple(args.basin_offsets)),
+                               basin=None if args.no_basin else BasinBench(BasinConfig(tuple(args.basin_offsets))),
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     text = json.dumps(result, indent=None if args.json else 2)
     if args.out:
@@ -213,8 +214,10 @@ def cmd_fit_encoder(args) -> int:
         raise UserError(str(e)) from e
     fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
     out = args.out or encoders.default_conv_weights()
+    basin_groups = goal_basin.ranking_groups(goal_basin.training_basin_views(
+        tuple(args.seeds), args.repeats, tuple(args.route))) if args.basin else None
     summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg,
-                                 approach=args.approach, basin=args.basin)
+                                 approach=args.approach, basin_groups=basin_groups)
     print(json.dumps(summary))
     return 0
 
