@@ -8,11 +8,17 @@ from feelwm_jax.eval.goals import ARRIVAL_M, GoalSet, load_or_record_goals, sele
 from feelwm_jax.sim.routes import load_route
 
 
-def test_goal_frames_every_spacing_and_the_last():
+def test_goal_frames_evenly_spaced_no_further_apart_than_the_spacing():
     xy = np.stack([np.linspace(0, 11, 111), np.zeros(111)], 1)  # 0.1 m per frame
-    np.testing.assert_array_equal(select_goal_frames(xy, 3.0), [30, 60, 90, 110])
-    # A spaced goal within half a spacing of the end is dropped: 10 m -> goals at 3, 6 and the end.
-    np.testing.assert_array_equal(select_goal_frames(xy[:101], 3.0), [30, 60, 100])
+    # 10 m at most 3 m apart: four gaps of 2.5 m (not 3, 3, 3 and a remainder of 1).
+    np.testing.assert_array_equal(select_goal_frames(xy[:101], 3.0), [25, 50, 75, 100])
+    # Exactly divisible: 9 m -> 3, 6 and the end; shorter than the spacing -> the end alone.
+    np.testing.assert_array_equal(select_goal_frames(xy[:91], 3.0), [30, 60, 90])
+    np.testing.assert_array_equal(select_goal_frames(xy[:21], 3.0), [20])
+    # The old rule's long last gap (21.5 m at 5 m: 5, 5, 5, 6.5) is gone: every gap <= the spacing.
+    long = np.stack([np.linspace(0, 21.5, 216), np.zeros(216)], 1)
+    gaps = np.diff(np.concatenate([[0.0], long[select_goal_frames(long, 5.0), 0]]))
+    assert len(gaps) == 5 and gaps.max() <= 5.0 and gaps.max() - gaps.min() < 0.15
     with pytest.raises(ValueError):
         select_goal_frames(xy, 0.0)
 
@@ -42,7 +48,8 @@ def test_goal_frames_are_spaced_views_along_the_route(park_goals):
     cache, g = park_goals
     n = len(g.xy)
     assert n >= int(load_route("park").length // 3.0)
-    assert np.all(np.diff(g.arc_m) > 1.5) and np.allclose(np.diff(g.arc_m)[:-1], 3.0, atol=0.2)
+    gaps = np.diff(np.concatenate([[0.0], g.arc_m]))  # equal gaps of at most the spacing, the last included
+    assert gaps.max() <= 3.0 + 0.1 and gaps.max() - gaps.min() < 0.2 and gaps.min() > 2.0
     assert g.rgb.shape == (n, 64, 64, 3) and g.rgb.dtype == np.uint8 and g.rgb.std() > 5
     assert np.all((g.depth > 0) & (g.depth <= 30.0))
     # Distinct views: consecutive goal frames differ.

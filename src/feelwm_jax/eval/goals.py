@@ -1,8 +1,8 @@
 """Goal images from a reference traversal (the paper's single human-driven pass).
 
 The privileged reference-line follower (``sim.explore.reference_action``) drives each route's safe line
-once from the route start; the camera frame is kept every ``spacing_m`` metres of driven path, plus the
-frame where the traversal reached the final goal. The traversal drives on until it is within
+once from the route start; the camera frame is kept at equal steps of driven path no longer than ``spacing_m``,
+ending with the frame where the traversal reached the final goal. The traversal drives on until it is within
 ``ARRIVAL_M`` of the final goal, not the episodes' 1 m success radius: the last goal image is the view
 at the goal, as a human driver records it, not one taken up to a metre short of it (which left a
 robot that matched that view 0.9 m from the goal on park, right at the success boundary). Episodes
@@ -34,7 +34,7 @@ from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.terrain import load_world_spec
 from feelwm_jax.sim.world import build_world, with_routes
 
-# Goal images every 5 m of the reference traversal: at this spacing the straight lines between goal
+# Goal images at most 5 m apart along the reference traversal (equal gaps): at this spacing the straight lines between goal
 # positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
 # lie (benchmarks/README.md, closed loop); at 3 m they stayed within ~0.8 m of it.
 GOAL_SPACING_M = 5.0
@@ -89,20 +89,24 @@ def world_fingerprint(route, env_cfg: EnvConfig, spacing_m: float, speed: float)
     robot = (envs_dir() / "robots" / f"{env_cfg.robot}.xml").read_bytes()
     payload = json.dumps({"world": spec, "goals": route.goals, "reference": route.reference,
                           "env": dataclasses.asdict(env_cfg), "spacing_m": spacing_m, "speed": speed,
-                          "arrival_m": ARRIVAL_M},
+                          "arrival_m": ARRIVAL_M, "frames": "even"},
                          sort_keys=True, default=str).encode()
     return hashlib.sha256(payload + robot).hexdigest()
 
 
 def select_goal_frames(xy: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Indices of the frames every ``spacing_m`` of driven path along ``xy`` [T, 2], ending with the last
-    frame; a spaced goal closer than half a spacing to the last one is dropped."""
+    """Indices of goal frames along ``xy`` [T, 2] evenly spaced in driven path, at most ``spacing_m`` apart,
+    ending with the last frame: the fewest equal gaps no longer than the spacing. Equal gaps, not a goal
+    every ``spacing_m`` plus a remainder: with the remainder the last gap could reach 1.5 spacings (6.9 m on
+    park), and that is where Feel-WM C5 lost park's final goal (README, "C5 fails where its last goal image
+    is 7 m away": 30 % with a 6.9 m last gap, 80 % with 4.9 m, same starts)."""
     if spacing_m <= 0:
         raise ValueError(f"goal spacing must be positive, got {spacing_m}")
     step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(step)])
-    marks = np.arange(spacing_m, arc[-1] - 0.5 * spacing_m, spacing_m)
-    idx = np.searchsorted(arc, marks)
+    gaps = max(1, int(np.ceil(arc[-1] / spacing_m - 1e-6)))
+    marks = arc[-1] * np.arange(1, gaps) / gaps
+    idx = np.abs(arc[None, :] - marks[:, None]).argmin(axis=1)  # the frame nearest each mark
     return np.concatenate([idx, [len(xy) - 1]]).astype(np.int64)
 
 
@@ -171,7 +175,8 @@ def record_goals(routes, spacing_m: float = GOAL_SPACING_M, speed: float | None 
                                  arc[idx].astype(np.float32), float(spacing_m), xy.astype(np.float32),
                                  float(end[w] * cfg.control_dt),
                                  world_fingerprint(rs[w], env_cfg, spacing_m, speed))
-        log(f"[goals] {name}: {len(idx)} goals every {spacing_m:g} m over {arc[-1]:.1f} m driven "
+        log(f"[goals] {name}: {len(idx)} goals {arc[-1] / len(idx):.2f} m apart (at most {spacing_m:g}) over "
+            f"{arc[-1]:.1f} m driven "
             f"in {end[w] * cfg.control_dt:.1f} s")
     return out_sets
 
