@@ -117,6 +117,24 @@ def test_fidelity_cli_drives_the_robot_its_checkpoints_were_trained_on(tmp_path,
     assert not (out / "goals").exists()
 
 
+def test_fidelity_cli_scores_a_route_part(tmp_path, capsys, monkeypatch):
+    """`eval fidelity --from-goal K` scores the rest of each route from route goal K (its states and goal
+    images), and refuses a goal no part starts at."""
+    import feelwm_jax.cli.eval as cli_eval
+
+    run, _ = _tiny_run(tmp_path, 0.5)
+    seen = {}
+    monkeypatch.setattr(cli_eval, "evaluate_fidelity",
+                        lambda models, routes, out, *a, **k: seen.update(routes=routes) or {"targets_met": {}})
+    assert cli.main(["eval", "fidelity", "--ckpt", str(run), "--route", "park", "--from-goal", "2",
+                     "--out", str(tmp_path / "fid")]) == 0
+    (part,) = seen["routes"]
+    assert part.name == "park-from-goal2" and part.goals == load_route("park").goals[2:]
+    assert cli.main(["eval", "fidelity", "--ckpt", str(run), "--route", "park", "--from-goal", "0",
+                     "--out", str(tmp_path / "fid0")]) == 2
+    assert "a route part starts at goal 1" in capsys.readouterr().err
+
+
 def test_every_method_and_metric_is_reported(evaluated):
     rc, out, _, _ = evaluated
     assert rc == 0

@@ -116,7 +116,8 @@ def cmd_eval_fidelity(args) -> int:
         if args.driver == "model":
             ranking = dataclasses.replace(ranking, driver=next(iter(models)))
         pcfg = _with_planner_args(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
-        result = evaluate_fidelity(models, routes_for(args.route, args.until_goal), args.out, pcfg, ranking,
+        routes = routes_for(args.route, args.until_goal, args.from_goal)
+        result = evaluate_fidelity(models, routes, args.out, pcfg, ranking,
                                    batches=args.batches, batch_size=args.batch_size, goals_dir=args.goals_dir,
                                    seed=args.seed, robot=args.robot)
     except (FileNotFoundError, ValueError) as e:
@@ -318,6 +319,8 @@ def _register_eval(add) -> None:
     f.add_argument("--robot", choices=ROBOTS, default="husky",
                    help="the simulated robot the checkpoints were trained on: the ranking half drives it")
     f.add_argument("--until-goal", type=int, default=None, help="only each route's section up to this route goal")
+    f.add_argument("--from-goal", type=int, default=None, help="only the rest of each route from this route goal "
+                   "(routes.from_goal): states on its last segments, with the goal images recorded for that part")
     f.add_argument("--out", required=True, help="folder: fidelity.json, fidelity_loss.png, fidelity_ranking.png")
     f.add_argument("--batches", type=int, default=16, help="held-out batches for the offline half")
     f.add_argument("--batch-size", type=int, default=16)

@@ -34,9 +34,9 @@ from feelwm_jax.sim.routes import as_route
 from feelwm_jax.sim.terrain import load_world_spec
 from feelwm_jax.sim.world import build_world, with_routes
 
-# Goal images at most 5 m apart along the reference traversal (equal gaps): at this spacing the straight lines between goal
-# positions cut the reference line's bends by up to ~1.4 m, which is where the forest and hill hazards
-# lie (benchmarks/README.md, closed loop); at 3 m they stayed within ~0.8 m of it.
+# Goal images at most 5 m apart along the reference traversal (equal gaps): at this spacing the straight
+# lines between goal positions cut the reference line's bends by up to ~1.4 m, which is where the forest and
+# hill hazards lie (benchmarks/README.md, closed loop); at 3 m they stayed within ~0.8 m of it.
 GOAL_SPACING_M = 5.0
 # The recording traversal ends this close to the final goal (the env's arrival rule with this radius).
 ARRIVAL_M = 0.25
