@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from feelwm_jax import similarity
-    from feelwm_jax.bench.goal_signal import encode_views
+    from feelwm_jax.bench.goal_signal import encode_views, patch_rows
     from feelwm_jax.data.dataset import load_manifest
     from feelwm_jax.eval.models import encoder_from_manifest
     from feelwm_jax.sim.env import RoughTerrainEnv
@@ -129,10 +129,8 @@ def main(argv=None) -> int:
         tokens = encode_views(encoder, rgb, depth).reshape(*swept.shape[:2], *goal_tokens.shape[1:])
         off = line_distance(poses[:, :2], goals["xy"])
         rows = {"states": int(len(poses)), "episodes": int(len(set(eps.tolist())))}
-        grid = int(round(np.sqrt(tokens.shape[-2])))
         for rs in args.row_sets:
-            keep = np.arange(tokens.shape[-2]) if rs == "all" else np.concatenate(
-                [np.arange(int(r) * grid, (int(r) + 1) * grid) for r in rs.split(",")])
+            keep = patch_rows(tokens.shape[-2], rs)
             for o in args.objective:
                 sims = np.asarray(score[o](jnp.asarray(tokens[..., keep, :]), jnp.asarray(goal_tokens[gidx][:, keep])))
                 rows[o if rs == "all" else f"{o} rows {rs}"] = summarize(offsets[np.argmax(sims, 1)], gidx, off)

@@ -65,7 +65,7 @@ def main(argv=None) -> int:
 
     from feelwm_jax import encoders
     from feelwm_jax import plan as plan_mod
-    from feelwm_jax.bench.goal_signal import _scorer, encode_views
+    from feelwm_jax.bench.goal_signal import _scorer, encode_views, patch_rows
     from feelwm_jax.sim.env import RoughTerrainEnv
     from feelwm_jax.sim.views import ViewRenderer
 
@@ -80,10 +80,8 @@ def main(argv=None) -> int:
         poses = field_poses(xy, float(yaw), args.along, args.lateral, args.headings)
         rgb, depth = renderer.render_many(np.concatenate([poses.reshape(-1, 3), [[xy[0], xy[1], yaw]]]))
         tokens = encode_views(encoder, rgb, depth)
-        grid = int(round(np.sqrt(tokens.shape[-2])))
         for rs in args.row_sets:
-            keep = np.arange(tokens.shape[-2]) if rs == "all" else np.concatenate(
-                [np.arange(int(r) * grid, (int(r) + 1) * grid) for r in rs.split(",")])
+            keep = patch_rows(tokens.shape[-2], rs)
             sims = np.asarray(score(jnp.asarray(tokens[None, :-1, keep]), jnp.asarray(tokens[None, -1, keep])))
             sims = sims[0].reshape(poses.shape[:3])
             best, heading = sims.max(-1), np.asarray(args.headings)[sims.argmax(-1)]

@@ -157,3 +157,13 @@ def test_ranking_groups_and_targets():
     good = {"arc_choice": {"3m": {"within_one": 0.95, "regret_m": 0.05}}, "heading_sweep": {"within_15deg": 0.9}}
     bad = {"arc_choice": {"3m": {"within_one": 0.95, "regret_m": 0.2}}, "heading_sweep": {"within_15deg": 0.9}}
     assert gs.meets_targets({"a": good}) and not gs.meets_targets({"a": good, "b": bad})
+
+
+def test_patch_rows_picks_whole_rows_of_the_grid():
+    np.testing.assert_array_equal(gs.patch_rows(16, "all"), np.arange(16))
+    np.testing.assert_array_equal(gs.patch_rows(16, "0"), [0, 1, 2, 3])
+    np.testing.assert_array_equal(gs.patch_rows(16, "2,3"), np.arange(8, 16))
+    with pytest.raises(ValueError, match="rows 0..3"):
+        gs.patch_rows(16, "4")
+    with pytest.raises(ValueError, match="square"):
+        gs.patch_rows(12, "0")

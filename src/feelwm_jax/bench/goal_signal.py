@@ -214,6 +214,20 @@ def render_route_views(renderer, route, cfg: GoalSignalConfig) -> RouteViews:
 _JIT: dict[int, object] = {}
 
 
+def patch_rows(num_tokens: int, row_set: str) -> np.ndarray:
+    """Token indices of a square patch grid's rows: ``"all"``, or a comma list of rows (top row 0), e.g.
+    ``"2,3"``: scoring only part of the view shows which part carries (or misleads) the goal signal."""
+    grid = int(round(np.sqrt(num_tokens)))
+    if grid * grid != num_tokens:
+        raise ValueError(f"{num_tokens} tokens are not a square patch grid")
+    if row_set == "all":
+        return np.arange(num_tokens)
+    rows = [int(r) for r in row_set.split(",")]
+    if not rows or min(rows) < 0 or max(rows) >= grid:
+        raise ValueError(f"rows {row_set!r}: the grid has rows 0..{grid - 1}")
+    return np.concatenate([np.arange(r * grid, (r + 1) * grid) for r in rows])
+
+
 def encode_views(encoder, rgb, depth, batch: int = 256) -> np.ndarray:
     """Tokens [..., N, E] of views [..., H, W, 3] + depth [..., H, W]: RGB-D for the patch encoders, RGB
     (ImageNet-normalised at the encoder's size) for DINOv2."""
