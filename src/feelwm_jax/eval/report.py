@@ -406,7 +406,8 @@ def _route_notes(r) -> list[str]:
     info, lines = r.info or {}, []
     g = info.get("goals")
     if g:
-        lines.append(f"Goals: {g.get('count')} goal images every {g.get('spacing_m')} m; {g.get('rule', '')}.")
+        lines.append(f"Goals: {g.get('count')} goal images at equal gaps of at most {g.get('spacing_m')} m; "
+                     f"{g.get('rule', '')}.")
     p, loop = info.get("planner"), info.get("loop") or {}
     if p:
         lines.append(f"Planner: CEM, {p.get('num_candidates')} candidates x {p.get('iterations')} iterations, "
