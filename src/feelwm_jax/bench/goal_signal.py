@@ -555,14 +555,14 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
     arcs = RankingGroups.from_views(views, "arcs")
     groups = RankingGroups.from_views(views, "approach") if approach else None
     del views
-    side, basin = basin_groups, basin_groups is not None
     render_s = time.perf_counter() - t0
     extra = f" and {len(groups)} approach groups of {groups.distances.shape[1]}" if approach else ""
-    extra += f" and {len(side)} off-line (basin) groups" if basin else ""
+    extra += f" and {len(basin_groups)} off-line (basin) groups" if basin_groups is not None else ""
     log(f"[fit-encoder] {len(arcs)} arc groups of {arcs.distances.shape[1]} candidates{extra} from terrain seeds "
         f"{list(seeds)} in {render_s:.0f} s; training {fit_cfg.steps} steps")
     # Steps cycle: where to turn (arcs), how far to drive (approach), how to get back to the line (basin).
-    samplers = [g.sampler(fit_cfg.batch, fit_cfg.seed + k) for k, g in enumerate([arcs, groups, side]) if g is not None]
+    samplers = [g.sampler(fit_cfg.batch, fit_cfg.seed + k)
+                for k, g in enumerate([arcs, groups, basin_groups]) if g is not None]
     sample = lambda i: samplers[i % len(samplers)](i // len(samplers))
     params, losses = conv.fit(sample, conv_cfg, fit_cfg, log=log)
     spec, _ = load_world_spec(env_cfg.world)
@@ -570,7 +570,8 @@ def train_conv_encoder(out, seeds=(1, 2, 3), repeats: int = 3, routes=("park", "
             "world": env_cfg.world,
             "world_spec_sha256": hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest(),
             "camera_mount": env_cfg.camera_mount, "groups": len(arcs),
-            "approach_groups": len(groups) if approach else 0, "basin_groups": len(side) if basin else 0,
+            "approach_groups": len(groups) if approach else 0,
+            "basin_groups": 0 if basin_groups is None else len(basin_groups),
             "fit": dataclasses.asdict(fit_cfg),
             "final_loss": float(np.mean(losses[-fit_cfg.log_every:])), "render_s": round(render_s, 1),
             "train_s": round(time.perf_counter() - t0 - render_s, 1)}

@@ -15,8 +15,7 @@ import numpy as np
 
 from feelwm_jax import encoders, parallel, plan, similarity
 from feelwm_jax.bench import closed_loop as closed_loop_bench
-from feelwm_jax.bench import goal_basin
-from feelwm_jax.bench.goal_basin import BasinBench, BasinConfig
+from feelwm_jax.bench.goal_basin import BasinBench, BasinConfig, ranking_groups, training_basin_views
 from feelwm_jax.bench.goal_signal import GoalSignalConfig, bench_goal_signal, train_conv_encoder
 from feelwm_jax.cli import UserError
 from feelwm_jax.config import PRESETS, get_preset
@@ -215,7 +214,7 @@ def cmd_fit_encoder(args) -> int:
         raise UserError(str(e)) from e
     fcfg = conv.FitConfig(steps=args.steps, batch=args.batch_size, seed=args.seed)
     out = args.out or encoders.default_conv_weights()
-    basin_groups = goal_basin.ranking_groups(goal_basin.training_basin_views(
+    basin_groups = ranking_groups(training_basin_views(
         tuple(args.seeds), args.repeats, tuple(args.route))) if args.basin else None
     summary = train_conv_encoder(out, tuple(args.seeds), args.repeats, tuple(args.route), ccfg, fcfg,
                                  approach=args.approach, basin_groups=basin_groups)
