@@ -81,10 +81,32 @@ def test_dropout_identity_in_eval_and_scaled_in_training():
     y = np.asarray(nn.dropout(jax.random.key(0), x, 0.5))
     assert set(np.unique(y)) <= {0.0, 2.0}
     assert 0.4 < (y == 0).mean() < 0.6
-    # At the paper's rate the byte mask drops ~10 % and keeps the mean (rate quantised to 26/256).
+    # At the paper's rate: ~10 % dropped (binomial std at n = 200k: 0.00067) and the mean kept.
     z = np.asarray(nn.dropout(jax.random.key(1), jnp.ones((200_000,)), 0.1))
-    assert abs((z == 0).mean() - 26 / 256) < 0.003
+    assert abs((z == 0).mean() - 0.1) < 0.003
     assert abs(z.mean() - 1.0) < 0.005
+
+
+def test_hashed_dropout_masks_are_uniform_and_independent():
+    """The counter-hash bits behind dropout: uniform bytes, no correlation between neighbours, between keys
+    (split, or one fold_in apart), or along any axis of a batched draw (what vmap over keys gives)."""
+    n = 1 << 18
+    bits = np.asarray(nn.hashed_bits(jax.random.key(0), (n,)))
+    counts = np.bincount(bits >> 24, minlength=256)  # top byte: chi-square with 255 dof, mean 255, sd 22.6
+    chi2 = ((counts - n / 256) ** 2 / (n / 256)).sum()
+    assert 150 < chi2 < 380, chi2
+    u = bits / 2.0**32
+    assert abs(np.corrcoef(u[:-1], u[1:])[0, 1]) < 0.01
+    k0, k1 = jax.random.split(jax.random.key(3))
+    others = [nn.hashed_bits(k1, (n,)), nn.hashed_bits(jax.random.fold_in(k0, 1), (n,))]
+    for other in others:
+        v = np.asarray(other) / 2.0**32
+        assert abs(np.corrcoef(u, v)[0, 1]) < 0.01
+        assert abs(((u < 0.1) == (v < 0.1)).mean() - (0.1**2 + 0.9**2)) < 0.005  # masks agree as chance does
+    batched = np.asarray(jax.vmap(lambda k: nn.hashed_bits(k, (4096,)))(jax.random.split(jax.random.key(4), 64)))
+    rows = batched / 2.0**32
+    assert np.abs(np.corrcoef(rows)[np.triu_indices(64, 1)]).max() < 0.08  # 2016 pairs, sd 0.0156 each
+    assert abs(rows.mean() - 0.5) < 0.005
 
 
 def test_materialize_draws_independent_leaves_with_their_std():
