@@ -1,5 +1,6 @@
 """`feelwm train --synthetic` end to end: progress, final JSON, checkpoints, resume."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -113,6 +114,20 @@ def test_bench_planner_prints_the_json_fields(capsys):
     assert result["torch_eager_replan_ms"] is None and "not run" in result["torch_note"]  # --no-torch
     assert result["scaling"][0]["envs"] == 2 and result["scaling"][0]["candidate_steps_per_s"] > 0
 
+
+
+def test_bench_train_step_times_a_recipe_with_model_overrides(capsys):
+    args = ["bench", "train-step", "--presets", "tiny", "--iters", "1", "--batch-size", "4", "--variant", "noprop",
+            "--model", "depth=1", "--json"]
+    assert main(args) == 0
+    row = _last_json(capsys.readouterr().out)["results"][0]
+    assert row["variant"] == "noprop" and row["model_overrides"] == ["depth=1"] and row["batch_size"] == 4
+    assert row["samples_per_s"] > 0 and 0 < row["mfu"] < 1
+    from feelwm_jax.bench.model import candidate_step_flops
+
+    one_layer = dataclasses.replace(config.tiny().model, depth=1)
+    assert row["model_gflop_per_step"] == round(3 * 8 * 4 * candidate_step_flops(one_layer) / 1e9, 3)
+    assert main(["bench", "train-step", "--presets", "tiny", "--model", "depht=1"]) == 2  # a typo is refused
 
 def test_held_out_failure_auc_draws_batches_until_both_classes_are_there():
     """Failures are rare: when the first held-out batches hold no unsafe step, the AUC keeps drawing

@@ -79,6 +79,25 @@ def test_dynamics_is_frame_block_causal(tiny_cfg, tiny_params):
         assert np.all(g[: i + 1] > 0.0), f"frame {i} ignores its own or earlier frames: {g}"
 
 
+@pytest.mark.parametrize("depth", [1, 2])
+def test_current_frame_dynamics_equals_the_full_passes_last_frame(depth):
+    """``current_only`` (what ``step`` runs: the last layer for the current frame alone) changes nothing
+    of the current frame's output, adaLN modulation included (its zero init is perturbed away)."""
+    cfg = dataclasses.replace(config.tiny().model, depth=depth)
+    params = model.init_params(jax.random.key(0), cfg)
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    noise = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree_util.tree_unflatten(
+        tree, [a + 0.1 * jax.random.normal(k, a.shape) for a, k in zip(leaves, noise, strict=True)])
+    x = jax.random.normal(jax.random.key(2), (cfg.context_frames, cfg.num_tokens, cfg.width))
+    emb = model.action_embedding(params, cfg, jax.random.normal(jax.random.key(3), (cfg.context_frames, 4)))
+    full = model.dynamics(params, cfg, x, act_emb=emb)
+    current = model.dynamics(params, cfg, x, act_emb=emb, current_only=True)
+    assert current.shape == (cfg.num_tokens, cfg.width)
+    np.testing.assert_allclose(np.asarray(current), np.asarray(full[-1]), rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(full[-1] - full[0]))) > 1e-2  # the frames differ: the check can fail
+
+
 def test_frame_causal_mask_layout():
     m = np.asarray(model.frame_causal_mask(3, 2))
     want = np.array([[1, 1, 0, 0, 0, 0]] * 2 + [[1, 1, 1, 1, 0, 0]] * 2 + [[1] * 6] * 2, bool)

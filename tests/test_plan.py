@@ -350,7 +350,9 @@ def test_flop_counts_by_hand(tiny_cfg):
     cfg = tiny_cfg.model  # T=4, N=S=4, E=16, D=32, MLP 128, 2 layers
     rows = 16
     layer = 2 * rows * (4 * 32 * 32 + 2 * 32 * 128) + 4 * rows * rows * 32
-    plain = 2 * layer + 2 * 4 * 4 * 16 * 32 + 2 * 4 * 32 * 16
+    # The last layer: keys and values of all 16 rows, queries, output and MLP of the current frame's 4.
+    last = 2 * rows * 2 * 32 * 32 + 2 * 4 * (2 * 32 * 32 + 2 * 32 * 128) + 4 * 4 * rows * 32
+    plain = layer + last + 2 * 4 * 4 * 16 * 32 + 2 * 4 * 32 * 16
     assert candidate_step_flops(cfg, fast=False) == plain
     fast = candidate_step_flops(cfg, fast=True)
-    assert 0.5 * plain < fast < 0.8 * plain
+    assert 0.5 * plain < fast < 0.9 * plain  # the shared context frames of the first steps are not counted

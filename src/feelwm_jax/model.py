@@ -168,11 +168,21 @@ def norm_modulated(p: Params, x: jax.Array, mod: jax.Array | None, which: int, e
     return h * (1.0 + scale) + shift
 
 
-def _block(p: Params, x: jax.Array, mask: jax.Array, cfg: ModelConfig, key, mod=None) -> jax.Array:
-    """Pre-norm transformer block. x [L, D], mod [L, 4D] | None (``block_modulation``)."""
+def _block(p: Params, x: jax.Array, mask: jax.Array | None, cfg: ModelConfig, key, mod=None,
+           query_rows: int | None = None) -> jax.Array:
+    """Pre-norm transformer block. x [L, D], mod [L, 4D] | None (``block_modulation``).
+
+    ``query_rows`` q: only the last q rows are updated (they read all L as keys/values; mask [L, L] is
+    sliced to them) and [q, D] is returned: the rest of a last layer's output is never read.
+    """
     k_attn, k_res1, k_mlp, k_res2 = jax.random.split(key, 4) if key is not None else (None,) * 4
     h = norm_modulated(p, x, mod, 0, cfg.layer_norm_eps)
-    h = nn.attention(p["attn"], h, h, mask, cfg.num_heads, key=k_attn, rate=cfg.dropout)
+    h_q = h
+    if query_rows is not None:
+        x, h_q = x[-query_rows:], h[-query_rows:]
+        mod = None if mod is None else mod[-query_rows:]
+        mask = None if mask is None else mask[-query_rows:]
+    h = nn.attention(p["attn"], h_q, h, mask, cfg.num_heads, key=k_attn, rate=cfg.dropout)
     x = x + nn.dropout(k_res1, h, cfg.dropout)
     h = nn.mlp(p["mlp"], norm_modulated(p, x, mod, 1, cfg.layer_norm_eps), key=k_mlp, rate=cfg.dropout)
     return x + nn.dropout(k_res2, h, cfg.dropout)
@@ -189,8 +199,14 @@ def _cross_block(p: Params, q: jax.Array, kv: jax.Array, cfg: ModelConfig) -> ja
     return q + nn.mlp(p["mlp"], nn.layernorm(p["norm_mlp"], q, eps))
 
 
-def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None, act_emb: jax.Array | None = None) -> jax.Array:
-    """Frame-block-causal transformer. x [T, S, D], act_emb [T, D] | None -> final-normed [T, S, D]."""
+def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None, act_emb: jax.Array | None = None,
+             current_only: bool = False) -> jax.Array:
+    """Frame-block-causal transformer. x [T, S, D], act_emb [T, D] | None -> final-normed [T, S, D].
+
+    ``current_only``: -> [S, D], the current (last) frame only, equal to the full output's [-1]. The last
+    layer then computes queries and MLP for that frame alone (keys and values for all): the other frames'
+    last-layer outputs are never read, and skipping them is a quarter of the layer's rows at T = 4.
+    """
     t, s, d = x.shape
     mask = frame_causal_mask(t, s)
     keys = jax.random.split(key, cfg.depth) if key is not None else None
@@ -199,9 +215,17 @@ def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None, act_emb: 
         p, k = xs
         return _block(p, h, mask, cfg, k, block_modulation(p, act_emb, s)), None
 
-    # Layers are stacked on a leading axis and scanned: one compiled block, whatever the depth.
-    h, _ = jax.lax.scan(layer, x.reshape(t * s, d), (params["blocks"], keys))
-    return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps).reshape(t, s, d)
+    blocks, h = params["blocks"], x.reshape(t * s, d)
+    if not current_only:
+        # Layers are stacked on a leading axis and scanned: one compiled block, whatever the depth.
+        h, _ = jax.lax.scan(layer, h, (blocks, keys))
+        return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps).reshape(t, s, d)
+    first = jax.tree_util.tree_map(lambda a: a[:-1], blocks)
+    last = jax.tree_util.tree_map(lambda a: a[-1], blocks)
+    h, _ = jax.lax.scan(layer, h, (first, None if keys is None else keys[:-1]))
+    # The current frame's queries see every frame of the window: no mask.
+    h = _block(last, h, None, cfg, None if keys is None else keys[-1], block_modulation(last, act_emb, s), s)
+    return nn.layernorm(params["final_norm"], h, cfg.layer_norm_eps)
 
 
 def action_features(cfg: ModelConfig, actions: jax.Array) -> jax.Array:
@@ -284,7 +308,7 @@ def step(
     ``key`` enables dropout (training); None is evaluation.
     """
     x_in, x = embed_frames(params, cfg, tokens, cond, actions, jnp.arange(tokens.shape[0]))
-    h = dynamics(params, cfg, x, key, action_embedding(params, cfg, actions))[-1]  # [S, D], the current frame
+    h = dynamics(params, cfg, x, key, action_embedding(params, cfg, actions), current_only=True)  # [S, D]
     return readout(params, cfg, h, x_in[-1], None if cond is None else cond[-1], tokens[-1])
 
 
@@ -306,6 +330,7 @@ def unroll(
     teacher: Context | None = None,
     teacher_force: jax.Array | bool = False,
     key=None,
+    scan_unroll: int | bool = 1,
 ) -> StepOutput:
     """H autoregressive steps of ``step`` with a sliding window. Returns outputs stacked [H, ...].
 
@@ -314,6 +339,7 @@ def unroll(
     teacher: ground-truth future frames (tokens [H, N, E], cond [H, Pe] | None). When
     ``teacher_force`` (a scalar bool, one decision for the whole rollout) is true, the window
     advances with those instead of the model's own predictions.
+    ``scan_unroll``: ``lax.scan``'s unroll (training unrolls all H steps: see ``forward_train``).
     """
     t, h = cfg.context_frames, cfg.horizon
     if actions.shape != (t + h - 1, ACTION_DIM):
@@ -334,7 +360,7 @@ def unroll(
         cond = None if new_cond is None else jnp.concatenate([window.cond[1:], new_cond[None]], axis=0)
         return Context(tokens, cond), out
 
-    _, outs = jax.lax.scan(body, context, (jnp.arange(h), keys, teacher))
+    _, outs = jax.lax.scan(body, context, (jnp.arange(h), keys, teacher), unroll=scan_unroll)
     return outs
 
 
@@ -384,9 +410,12 @@ def forward_train(
 
     With ``teacher_force`` the whole rollout consumes ground-truth frames (tokens and the proprio
     encoder on the real windows); otherwise its own predictions, exactly as ``rollout``.
+    The H steps are unrolled: rolled, the backward pass writes every step's activations into stacked,
+    zero-initialised buffers and slices them back out, which on the 2-core CPU cost ~15 % of the step.
     """
     t = cfg.context_frames
     cond = encode_proprio(params, cfg, proprio) if cfg.proprio_input else None
     context = Context(tokens[:t], None if cond is None else cond[:t])
     teacher = Context(tokens[t:], None if cond is None else cond[t:])
-    return unroll(params, cfg, context, actions, teacher=teacher, teacher_force=teacher_force, key=key)
+    return unroll(params, cfg, context, actions, teacher=teacher, teacher_force=teacher_force, key=key,
+                  scan_unroll=True)

@@ -7,7 +7,6 @@ baseline measured in the same process (here: a dense matmul of similar size, for
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import jax
@@ -16,18 +15,19 @@ import numpy as np
 
 from feelwm_jax import model, parallel, plan, planner_model, train
 from feelwm_jax.bench.timing import machine, matmul_peak_gflops, progress, time_compiled
-from feelwm_jax.config import ModelConfig, get_preset
+from feelwm_jax.config import ModelConfig, build_config, get_preset
 from feelwm_jax.data.synthetic import SyntheticSource
 
 
 def candidate_step_flops(cfg: ModelConfig, fast: bool = False) -> float:
     """Matmul FLOPs of one rollout step of one candidate, averaged over the H steps.
 
-    ``fast=False``: the plain step (every window frame through every layer). ``fast=True``: what
-    ``candidates.rollout_candidates`` runs per candidate (shared context frames are per robot, not
-    per candidate, and left out; the last layer only for the current frame). Counts dense layers,
-    attention scores and heads; norms, FiLM and elementwise work are left out, so MFU computed
-    from it slightly understates the work done.
+    Both paths run the last layer for the current frame only (``model.dynamics(current_only=True)``:
+    keys and values for the whole window, queries and MLP for one frame). ``fast=False``: the plain step
+    (every window frame through the other layers), what training and ``model.rollout`` run.
+    ``fast=True``: what ``candidates.rollout_candidates`` runs per candidate (shared context frames are
+    per robot, not per candidate, and left out). Counts dense layers, attention scores and heads; norms,
+    FiLM and elementwise work are left out, so MFU computed from it slightly understates the work done.
     """
     t, n, e, d, s = cfg.context_frames, cfg.num_tokens, cfg.token_dim, cfg.width, cfg.tokens_per_frame
     hm = cfg.mlp_hidden
@@ -37,11 +37,8 @@ def candidate_step_flops(cfg: ModelConfig, fast: bool = False) -> float:
         q = t - p
         rows, keys = q * s, t * s
         full_layer = 2 * rows * (4 * d * d + 2 * d * hm) + 2 * 2 * rows * keys * d
-        if fast:
-            last = 2 * rows * 2 * d * d + 2 * s * (2 * d * d + 2 * d * hm) + 2 * 2 * s * keys * d
-            total += (cfg.depth - 1) * full_layer + last
-        else:
-            total += cfg.depth * full_layer
+        last = 2 * rows * 2 * d * d + 2 * s * (2 * d * d + 2 * d * hm) + 2 * 2 * s * keys * d
+        total += (cfg.depth - 1) * full_layer + last
         total += 2 * q * n * e * d + 2 * n * d * e  # input projection of the frames run, visual head
         if cfg.resampler_latents:
             m = cfg.resampler_latents
@@ -51,8 +48,11 @@ def candidate_step_flops(cfg: ModelConfig, fast: bool = False) -> float:
 
 
 def bench_train_step(presets: list[str], batch_size: int | None = None, steps: int = 5,
-                     devices: int | None = None) -> dict:
+                     devices: int | None = None, variant: str = "full", model_overrides: tuple[str, ...] = ()) -> dict:
     """compile_s and steady-state samples/s of ``train_step`` per preset, with an MFU estimate.
+
+    ``variant`` and ``model_overrides`` (``FIELD=VALUE``, as ``feelwm train --model``) time a training
+    recipe rather than the bare preset, e.g. ``depth=2`` at batch 16.
 
     ``devices`` N > 1: each preset is also timed data-parallel over N devices (``train.make_train_step``
     with a mesh; the same global batch), in the same process, with the scaling efficiency
@@ -64,9 +64,8 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
     rows = []
     for name in presets:
         progress(f"train_step: {name}")
-        cfg = get_preset(name)
-        if batch_size is not None:
-            cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=batch_size))
+        cfg = build_config(name, variant, batch_size=batch_size, model_overrides=model_overrides,
+                           model_label="--model")
         b = cfg.train.batch_size
         batch = SyntheticSource(cfg.model, batch_size=b).batch(0)
         optimizer = train.make_optimizer(cfg.train, 1000)
@@ -78,6 +77,8 @@ def bench_train_step(presets: list[str], batch_size: int | None = None, steps: i
         achieved = flops / timing["step_s_median"] / 1e9
         row = {
             "preset": name,
+            "variant": variant,
+            "model_overrides": list(model_overrides),
             "batch_size": b,
             "compile_s": round(timing["compile_s"], 3),
             "step_ms_median": round(1e3 * timing["step_s_median"], 2),

@@ -73,7 +73,10 @@ def cmd_bench(args) -> int:
     if args.bench == "train-step":
         try:
             result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters,
-                                                   devices=args.devices)
+                                                   devices=args.devices, variant=args.variant,
+                                                   model_overrides=tuple(args.model))
+        except ConfigError as err:
+            raise UserError(str(err)) from err
         except ValueError as err:  # a device count JAX does not have, or a batch it does not divide
             raise UserError(str(err)) from err
     else:
@@ -123,6 +126,9 @@ def register(add) -> None:
     bt.add_argument("--iters", type=int, default=5, help="timed steady-state steps")
     bt.add_argument("--devices", type=int, default=None,
                     help="also time the data-parallel step over N devices (same process, same global batch)")
+    bt.add_argument("--variant", choices=sorted(VARIANTS), default="full")
+    bt.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="ModelConfig overrides of every preset timed, as feelwm train --model (e.g. depth=2)")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench)
     bp = add(('bench', 'planner'))
