@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -85,10 +86,8 @@ def test_current_frame_dynamics_equals_the_full_passes_last_frame(depth):
     of the current frame's output, adaLN modulation included (its zero init is perturbed away)."""
     cfg = dataclasses.replace(config.tiny().model, depth=depth)
     params = model.init_params(jax.random.key(0), cfg)
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    noise = jax.random.split(jax.random.key(1), len(leaves))
-    params = jax.tree_util.tree_unflatten(
-        tree, [a + 0.1 * jax.random.normal(k, a.shape) for a, k in zip(leaves, noise, strict=True)])
+    flat, unflatten = jax.flatten_util.ravel_pytree(params)  # one draw: one compiled threefry call
+    params = unflatten(flat + 0.1 * jax.random.normal(jax.random.key(1), flat.shape))
     x = jax.random.normal(jax.random.key(2), (cfg.context_frames, cfg.num_tokens, cfg.width))
     emb = model.action_embedding(params, cfg, jax.random.normal(jax.random.key(3), (cfg.context_frames, 4)))
     full = model.dynamics(params, cfg, x, act_emb=emb)
