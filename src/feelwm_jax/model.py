@@ -205,7 +205,7 @@ def dynamics(params: Params, cfg: ModelConfig, x: jax.Array, key=None, act_emb: 
 
     ``current_only``: -> [S, D], the current (last) frame only, equal to the full output's [-1]. The last
     layer then computes queries and MLP for that frame alone (keys and values for all): the other frames'
-    last-layer outputs are never read, and skipping them is a quarter of the layer's rows at T = 4.
+    last-layer outputs are never read (at T = 4 the layer runs a quarter of its query rows).
     """
     t, s, d = x.shape
     mask = frame_causal_mask(t, s)
