@@ -75,9 +75,7 @@ def cmd_bench(args) -> int:
             result = benchmarking.bench_train_step(args.presets, batch_size=args.batch_size, steps=args.iters,
                                                    devices=args.devices, variant=args.variant,
                                                    model_overrides=tuple(args.model))
-        except ConfigError as err:
-            raise UserError(str(err)) from err
-        except ValueError as err:  # a device count JAX does not have, or a batch it does not divide
+        except ValueError as err:  # a bad --model item (ConfigError), a device count JAX lacks, a batch it won't divide
             raise UserError(str(err)) from err
     else:
         result = benchmarking.bench_planner(
