@@ -1,0 +1,91 @@
+"""Where a closed loop passed each goal image: closest approach, and on which side of the reference path.
+
+A closed loop's success rate says only whether the robot came within the radius of the last goal. Its
+misses on park (issue 13) all came close and passed on the same side; this measures that from the traces
+alone. For each episode of each method in ``traces_ROUTE.npz`` and each goal image of the goal set
+(``goals_ROUTE_*.npz``, the positions and the traversal they were recorded on): the closest distance to the
+goal's position, and the signed lateral offset (left of the traversal's direction > 0) of the robot where
+it came closest. Per method: how many episodes came within ``--radius`` of the last goal, and how many
+passed it on its left.
+
+    python experiments/goal_passes.py --traces runs/cl_C5visual_park_even/traces_park.npz \
+        --goals runs/goals_even/goals_park_5m.npz --out runs/goal_passes_visual.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def signed_offset(path_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Signed distance [...] of points xy [..., 2] to the polyline path_xy [M, 2]; left of its direction > 0."""
+    from feelwm_jax.geometry import project_on_polyline
+
+    path = np.asarray(path_xy, np.float64)
+    xy = np.asarray(xy, np.float64)
+    _, seg, dist = project_on_polyline(path, xy)
+    d = path[seg + 1] - path[seg]
+    r = xy - path[seg]
+    side = np.sign(d[..., 0] * r[..., 1] - d[..., 1] * r[..., 0])
+    return np.where(side == 0, 1.0, side) * dist
+
+
+def goal_passes(xy: np.ndarray, goals_xy: np.ndarray, path_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One episode's positions xy [n, 2] -> (closest distance [G] to each goal, signed offset [G] of the
+    position where it came closest)."""
+    if len(xy) == 0:
+        raise ValueError("an episode with no steps")
+    dist = np.linalg.norm(np.asarray(xy)[:, None] - np.asarray(goals_xy)[None], axis=-1)  # [n, G]
+    nearest = np.asarray(xy)[dist.argmin(0)]  # [G, 2]
+    return dist.min(0), signed_offset(path_xy, nearest)
+
+
+def summarize(traces, goals, radius: float) -> dict:
+    """Per method: every episode's closest distances and offsets, and counts at the last goal."""
+    gxy, path = np.asarray(goals["xy"]), np.asarray(goals["traversal_xy"])
+    out: dict = {}
+    for i, method in enumerate(map(str, traces["method"])):
+        n = int(traces["length"][i])
+        closest, offset = goal_passes(np.asarray(traces["poses"][i, :n, :2]), gxy, path)
+        row = out.setdefault(method, {"episodes": []})
+        row["episodes"].append({"episode": int(traces["episode"][i]), "steps": n,
+                                "closest_m": np.round(closest.astype(np.float64), 2).tolist(),
+                                "offset_m": np.round(offset, 2).tolist()})
+    for row in out.values():
+        last = np.array([[e["closest_m"][-1], e["offset_m"][-1]] for e in row["episodes"]])
+        miss = last[:, 0] > radius
+        row |= {"within_radius": int((~miss).sum()), "left_of_last": int((last[:, 1] > 0).sum()),
+                "misses_left": int((miss & (last[:, 1] > 0)).sum()),
+                "miss_closest_m": [round(float(last[miss, 0].min()), 2), round(float(last[miss, 0].max()), 2)]
+                if miss.any() else None}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--traces", required=True, type=Path, help="a closed loop's traces_ROUTE.npz")
+    ap.add_argument("--goals", required=True, type=Path, help="the goal set it ran with (goals_ROUTE_*.npz)")
+    ap.add_argument("--radius", type=float, default=1.0, help="m: the success radius (the paper's 1 m)")
+    ap.add_argument("--out", type=Path, help="JSON file (default: print only)")
+    args = ap.parse_args(argv)
+    traces, goals = np.load(args.traces, allow_pickle=True), np.load(args.goals, allow_pickle=True)
+    result = summarize(traces, goals, args.radius)
+    for method, row in result.items():
+        print(f"{method}: {row['within_radius']}/{len(row['episodes'])} within {args.radius:g} m of the last goal; "
+              f"{row['misses_left']} misses on its left; misses' closest {row['miss_closest_m']} m")
+        for e in row["episodes"]:
+            print(f"  episode {e['episode']:3d}: closest {e['closest_m']}  offset {e['offset_m']}")
+    if args.out:
+        args.out.write_text(json.dumps({"traces": str(args.traces), "goals": str(args.goals),
+                                        "radius_m": args.radius, "methods": result}, indent=1))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

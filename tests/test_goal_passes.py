@@ -1,0 +1,52 @@
+"""experiments/goal_passes.py: closest approach to each goal and the side of the path it was passed on."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import goal_passes as gp
+
+# A path east along y = 0 then north-east; goals on it at x = 2, 4 and the corner-after point (6, 2).
+PATH = np.array([[0.0, 0.0], [4.0, 0.0], [6.0, 2.0]])
+GOALS = np.array([[2.0, 0.0], [4.0, 0.0], [6.0, 2.0]])
+
+
+def test_offset_is_positive_left_of_the_path_direction_and_exact_in_distance():
+    off = gp.signed_offset(PATH, np.array([[1.0, 0.5], [3.0, -0.25], [5.0, 1.0 + 2**0.5]]))
+    np.testing.assert_allclose(off, [0.5, -0.25, 1.0], atol=1e-9)  # the last: 1 m left of the 45 deg leg
+
+
+def test_an_episode_north_of_the_path_passes_every_goal_on_its_left():
+    xs = np.linspace(0.0, 6.0, 61)
+    xy = np.stack([xs, np.where(xs < 4, 1.2, 1.2 + (xs - 4))], -1)  # 1.2 m north, then parallel to the leg
+    closest, offset = gp.goal_passes(xy, GOALS, PATH)
+    leg = 1.2 / 2**0.5  # beside the 45 deg leg the 1.2 m northward shift is 0.85 m across it
+    np.testing.assert_allclose(closest, [1.2, 1.2, leg], atol=1e-6)
+    np.testing.assert_allclose(offset, [1.2, leg, leg], atol=1e-6)  # at the corner the leg is nearer
+    _, south = gp.goal_passes(xy * [1, -1], GOALS * [1, -1], PATH * [1, -1])
+    assert np.all(south < 0)  # mirrored: the path turns right and the episode is right of it
+    with pytest.raises(ValueError, match="no steps"):
+        gp.goal_passes(np.zeros((0, 2)), GOALS, PATH)
+
+
+def test_summary_counts_successes_and_left_misses_per_method(tmp_path):
+    poses = np.zeros((3, 40, 6), np.float32)
+    t = np.linspace(0.0, 1.0, 40)
+    for i, (dy, end) in enumerate([(0.0, (6.0, 2.0)), (1.3, (5.0, 3.3)), (-1.5, (6.8, 0.6))]):
+        poses[i, :, 0] = t * end[0]
+        poses[i, :, 1] = dy + t * (end[1] - dy)
+    traces = {"method": np.array(["A", "A", "B"]), "episode": np.array([0, 1, 0]),
+              "length": np.array([40, 40, 40]), "poses": poses}
+    goals = {"xy": GOALS, "traversal_xy": PATH}
+    out = gp.summarize(traces, goals, radius=1.0)
+    assert out["A"]["within_radius"] == 1 and out["A"]["misses_left"] == 1
+    assert out["B"]["within_radius"] == 0 and out["B"]["misses_left"] == 0 and out["B"]["left_of_last"] == 0
+    np.savez(tmp_path / "traces.npz", **traces)
+    np.savez(tmp_path / "goals.npz", **goals)
+    assert gp.main(["--traces", str(tmp_path / "traces.npz"), "--goals", str(tmp_path / "goals.npz"),
+                    "--out", str(tmp_path / "p.json")]) == 0
+    assert json.loads((tmp_path / "p.json").read_text())["methods"]["A"]["within_radius"] == 1
