@@ -52,12 +52,13 @@ def summarize(traces, goals, radius: float) -> dict:
     for i, method in enumerate(map(str, traces["method"])):
         n = int(traces["length"][i])
         closest, offset = goal_passes(np.asarray(traces["poses"][i, :n, :2]), gxy, path)
-        row = out.setdefault(method, {"episodes": []})
+        row = out.setdefault(method, {"episodes": [], "_last": []})
         row["episodes"].append({"episode": int(traces["episode"][i]), "steps": n,
                                 "closest_m": np.round(closest.astype(np.float64), 2).tolist(),
                                 "offset_m": np.round(offset, 2).tolist()})
+        row["_last"].append((float(closest[-1]), float(offset[-1])))  # unrounded, for the radius test
     for row in out.values():
-        last = np.array([[e["closest_m"][-1], e["offset_m"][-1]] for e in row["episodes"]])
+        last = np.array(row.pop("_last"))
         miss = last[:, 0] > radius
         row |= {"within_radius": int((~miss).sum()), "left_of_last": int((last[:, 1] > 0).sum()),
                 "misses_left": int((miss & (last[:, 1] > 0)).sum()),
