@@ -166,6 +166,17 @@ def test_arc_sweep_measures_where_the_similarity_peaks():
     assert got["abs_error_rad_s"] == pytest.approx(got["bias_rad_s"])
     assert np.argmax(got["curve_true_z"]) == np.argmax(true[0]) and len(got["best_yaw_rate_pred"]) == 3
     assert cf.arc_summary(true, true, yaw)["bias_rad_s"] == 0.0
+    assert got["peak_fit"] is None  # every state peaks at the same true yaw rate: no line to fit
+
+
+def test_arc_peak_fit_separates_an_under_turning_model_from_a_one_sided_pull():
+    yaw = np.linspace(-1.0, 1.0, 201)
+    true_peaks = np.array([-0.3, -0.1, 0.0, 0.2])
+    curves = lambda peaks: np.stack([-np.abs(yaw - w) for w in peaks])
+    weak = cf.arc_summary(curves(2.0 * true_peaks), curves(true_peaks), yaw)["peak_fit"]
+    assert weak["gain"] == pytest.approx(2.0, abs=0.05) and weak["offset_rad_s"] == pytest.approx(0.0, abs=0.01)
+    pulled = cf.arc_summary(curves(true_peaks + 0.05), curves(true_peaks), yaw)["peak_fit"]
+    assert pulled["gain"] == pytest.approx(1.0, abs=0.05) and pulled["offset_rad_s"] == pytest.approx(0.05, abs=0.01)
 
 
 def test_score_summary_shows_a_risk_term_that_steers_the_planner_aside():

@@ -89,15 +89,23 @@ def arc_rates(pcfg: plan_mod.PlannerConfig) -> jax.Array:
 def arc_summary(pred_sim: np.ndarray, true_sim: np.ndarray, yaw_rates: np.ndarray) -> dict:
     """Per state [S, K] over the arc sweep: the yaw rate where predicted and true similarity peak, their
     signed difference (rad/s, positive: the model prefers turning further left), the Spearman, and the mean
-    z-scored curves (for the plot)."""
+    z-scored curves (for the plot). ``peak_fit``: the least-squares line best_pred = gain * best_true + offset
+    over states, which tells two failures apart that a mean bias mixes: gain > 1 is a model that turns the
+    view too little per yaw rate (it over-steers every correction, left and right alike), an offset is a
+    one-sided pull that a closed loop integrates into drift (None with fewer than 2 states or no spread)."""
     z = lambda x: (x - x.mean(1, keepdims=True)) / (x.std(1, keepdims=True) + 1e-9)
     best_p, best_t = yaw_rates[np.argmax(pred_sim, 1)], yaw_rates[np.argmax(true_sim, 1)]
     rho = np.array([spearman(p, t) for p, t in zip(pred_sim, true_sim, strict=True)])
     rho = rho[np.isfinite(rho)]
+    fit = None
+    if best_t.size >= 2 and np.ptp(best_t) > 0:
+        gain, offset = np.polyfit(best_t, best_p, 1)
+        fit = {"gain": float(gain), "offset_rad_s": float(offset)}
     return {"yaw_rates": [round(float(w), 4) for w in yaw_rates],
             "best_yaw_rate_pred": [round(float(w), 3) for w in best_p],
             "best_yaw_rate_true": [round(float(w), 3) for w in best_t],
             "bias_rad_s": float(np.mean(best_p - best_t)), "abs_error_rad_s": float(np.mean(np.abs(best_p - best_t))),
+            "peak_fit": fit,
             "spearman": float(rho.mean()) if rho.size else None,
             "curve_pred_z": [round(float(v), 3) for v in z(pred_sim).mean(0)],
             "curve_true_z": [round(float(v), 3) for v in z(true_sim).mean(0)]}
