@@ -6,7 +6,10 @@ alone. For each episode of each method in ``traces_ROUTE.npz`` and each goal ima
 (``goals_ROUTE_*.npz``, the positions and the traversal they were recorded on): the closest distance to the
 goal's position, and the signed lateral offset (left of the traversal's direction > 0) of the robot where
 it came closest. Per method: how many episodes came within ``--radius`` of the last goal, and how many
-passed it on its left.
+passed it on its left. And the approach profile: over every step up to the closest approach to the last
+goal, binned by the distance to the goal image the loop followed then (``goal_index``), the mean heading
+minus the path's direction and minus the bearing to that goal (left > 0) and the mean signed offset, which
+shows where on each approach a loop turns away from its path.
 
     python experiments/goal_passes.py --traces runs/cl_C5visual_park_even/traces_park.npz \
         --goals runs/goals_even/goals_park_5m.npz --out runs/goal_passes_visual.json
@@ -45,6 +48,43 @@ def goal_passes(xy: np.ndarray, goals_xy: np.ndarray, path_xy: np.ndarray) -> tu
     return dist.min(0), signed_offset(path_xy, nearest)
 
 
+def wrap(angle):
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float = 0.5, max_m: float = 6.0) -> dict:
+    """Steps of episodes (poses [E, T, >=6] (x, y, z, roll, pitch, yaw), goal_index [E, T], lengths [E]), each
+    episode up to its closest approach to the last goal (what it drives after has no goal ahead), binned by
+    their distance to the goal image each followed then: per bin [lo, lo + bin_m), the step count, the mean
+    heading minus the path's direction at the nearest path point and minus the bearing to that goal (rad,
+    wrapped, left > 0), and the mean signed offset from the path."""
+    from feelwm_jax.geometry import project_on_polyline
+
+    poses, goal_index, gxy = np.asarray(poses, np.float64), np.asarray(goal_index), np.asarray(goals_xy, np.float64)
+    path = np.asarray(path_xy, np.float64)
+    t = np.arange(poses.shape[1])[None]
+    to_last = np.linalg.norm(poses[..., :2] - gxy[-1], axis=-1)
+    to_last = np.where(t < np.asarray(lengths)[:, None], to_last, np.inf)
+    keep = (t <= to_last.argmin(1)[:, None]) & np.isfinite(to_last)
+    xy, yaw = poses[keep][:, :2], poses[keep][:, 5]
+    goal = gxy[np.clip(goal_index[keep], 0, len(gxy) - 1)]
+    dist = np.linalg.norm(goal - xy, axis=-1)
+    err = wrap(yaw - np.arctan2(goal[:, 1] - xy[:, 1], goal[:, 0] - xy[:, 0]))
+    d = np.diff(path, axis=0)[project_on_polyline(path, xy)[1]]
+    path_err = wrap(yaw - np.arctan2(d[:, 1], d[:, 0]))
+    offset = signed_offset(path_xy, xy)
+    edges = np.arange(0.0, max_m + 1e-9, bin_m)
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = (dist >= lo) & (dist < hi)
+        if sel.any():
+            rows.append({"from_m": round(float(lo), 2), "to_m": round(float(hi), 2), "steps": int(sel.sum()),
+                         "heading_minus_path_rad": round(float(path_err[sel].mean()), 3),
+                         "heading_minus_bearing_rad": round(float(err[sel].mean()), 3),
+                         "offset_m": round(float(offset[sel].mean()), 3)})
+    return {"bin_m": bin_m, "bins": rows}
+
+
 def summarize(traces, goals, radius: float) -> dict:
     """Per method: every episode's closest distances and offsets, and counts at the last goal."""
     gxy, path = np.asarray(goals["xy"]), np.asarray(goals["traversal_xy"])
@@ -57,7 +97,10 @@ def summarize(traces, goals, radius: float) -> dict:
                                 "closest_m": np.round(closest.astype(np.float64), 2).tolist(),
                                 "offset_m": np.round(offset, 2).tolist()})
         row["_last"].append((float(closest[-1]), float(offset[-1])))  # unrounded, for the radius test
-    for row in out.values():
+    methods = np.asarray(traces["method"]).astype(str)
+    for method, row in out.items():
+        m = methods == method
+        row["approach"] = approach_profile(traces["poses"][m], traces["goal_index"][m], traces["length"][m], gxy, path)
         last = np.array(row.pop("_last"))
         miss = last[:, 0] > radius
         row |= {"within_radius": int((~miss).sum()), "left_of_last": int((last[:, 1] > 0).sum()),
@@ -81,6 +124,11 @@ def main(argv=None) -> int:
               f"{row['misses_left']} misses on its left; misses' closest {row['miss_closest_m']} m")
         for e in row["episodes"]:
             print(f"  episode {e['episode']:3d}: closest {e['closest_m']}  offset {e['offset_m']}")
+        print("  approach (distance to the goal followed: heading - path direction, heading - bearing to the "
+              "goal, offset from the path):")
+        for b in row["approach"]["bins"]:
+            print(f"    {b['from_m']:4.1f}-{b['to_m']:4.1f} m: {b['heading_minus_path_rad']:+.3f} rad, "
+                  f"{b['heading_minus_bearing_rad']:+.3f} rad, {b['offset_m']:+.2f} m ({b['steps']} steps)")
     if args.out:
         args.out.write_text(json.dumps({"traces": str(args.traces), "goals": str(args.goals),
                                         "radius_m": args.radius, "methods": result}, indent=1))

@@ -40,7 +40,7 @@ def test_summary_counts_successes_and_left_misses_per_method(tmp_path):
         poses[i, :, 0] = t * end[0]
         poses[i, :, 1] = dy + t * (end[1] - dy)
     traces = {"method": np.array(["A", "A", "B"]), "episode": np.array([0, 1, 0]),
-              "length": np.array([40, 40, 40]), "poses": poses}
+              "length": np.array([40, 40, 40]), "poses": poses, "goal_index": np.zeros((3, 40), np.int32)}
     goals = {"xy": GOALS, "traversal_xy": PATH}
     out = gp.summarize(traces, goals, radius=1.0)
     assert out["A"]["within_radius"] == 1 and out["A"]["misses_left"] == 1
@@ -50,3 +50,30 @@ def test_summary_counts_successes_and_left_misses_per_method(tmp_path):
     assert gp.main(["--traces", str(tmp_path / "traces.npz"), "--goals", str(tmp_path / "goals.npz"),
                     "--out", str(tmp_path / "p.json")]) == 0
     assert json.loads((tmp_path / "p.json").read_text())["methods"]["A"]["within_radius"] == 1
+
+
+def test_approach_profile_bins_the_heading_error_by_the_distance_to_the_goal_followed():
+    path = np.array([[0.0, 0.0], [20.0, 0.0]])
+    goals = np.array([[5.0, 0.0], [10.0, 0.0]])
+    x = np.arange(0.0, 9.75, 0.25)  # 39 steps along the path, following goal 0 before x = 5, then goal 1
+    poses = np.zeros((2, 50, 6))
+    poses[:, :39, 0] = x
+    poses[0, :39, 5] = 0.2  # episode 0 heads 0.2 rad left of every bearing (each goal is straight ahead)
+    poses[1, :39, 1] = -0.5  # episode 1 drives 0.5 m right of the path, heading along it: right of the bearing
+    poses[:, 39:, 5] = 3.0  # steps past the episodes' ends must not count
+    goal_index = np.where(poses[..., 0] < 5.0, 0, 1)
+    one = gp.approach_profile(poses[:1], goal_index[:1], [39], goals, path, bin_m=1.0, max_m=6.0)
+    assert sum(b["steps"] for b in one["bins"]) == 39  # every step is within 5 m of the goal it follows
+    for b in one["bins"]:
+        assert b["heading_minus_bearing_rad"] == pytest.approx(0.2) and b["offset_m"] == pytest.approx(0.0)
+        assert b["heading_minus_path_rad"] == pytest.approx(0.2)
+    beside = gp.approach_profile(poses[1:], goal_index[1:], [39], goals, path, bin_m=1.0, max_m=6.0)["bins"]
+    err = [b["heading_minus_bearing_rad"] for b in beside]
+    assert all(e < 0 for e in err) and err == sorted(err)  # the goals are to its left, the nearer the wider
+    by_bin = {b["from_m"]: b["heading_minus_bearing_rad"] for b in beside}
+    assert -np.arctan2(0.5, 4.0) < by_bin[4.0] < -np.arctan2(0.5, 5.0)  # 0.5 m aside, 4-5 m out
+    assert all(b["offset_m"] == pytest.approx(-0.5) and b["heading_minus_path_rad"] == 0.0 for b in beside)
+    past = poses.copy()
+    past[0, 39:45, 0] = 9.75 + 0.25 * np.arange(1, 7)  # drives on past the last goal: those steps are left out
+    after = gp.approach_profile(past[:1], goal_index[:1], [45], goals, path, bin_m=1.0, max_m=6.0)
+    assert sum(b["steps"] for b in after["bins"]) == 40  # the 39 before and x = 10 (the closest) itself
