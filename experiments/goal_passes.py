@@ -57,7 +57,8 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
     episode up to its closest approach to the last goal (what it drives after has no goal ahead), binned by
     their distance to the goal image each followed then: per bin [lo, lo + bin_m), the step count, the mean
     heading minus the path's direction at the nearest path point and minus the bearing to that goal (rad,
-    wrapped, left > 0), and the mean signed offset from the path."""
+    wrapped, left > 0), and the mean signed offset from the path; and the same means per goal image followed
+    ("per_goal": where along the route a loop turns)."""
     from feelwm_jax.geometry import project_on_polyline
 
     poses, goal_index, gxy = np.asarray(poses, np.float64), np.asarray(goal_index), np.asarray(goals_xy, np.float64)
@@ -67,7 +68,8 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
     to_last = np.where(t < np.asarray(lengths)[:, None], to_last, np.inf)
     keep = (t <= to_last.argmin(1)[:, None]) & np.isfinite(to_last)
     xy, yaw = poses[keep][:, :2], poses[keep][:, 5]
-    goal = gxy[np.clip(goal_index[keep], 0, len(gxy) - 1)]
+    followed = np.clip(goal_index[keep], 0, len(gxy) - 1)
+    goal = gxy[followed]
     dist = np.linalg.norm(goal - xy, axis=-1)
     err = wrap(yaw - np.arctan2(goal[:, 1] - xy[:, 1], goal[:, 0] - xy[:, 0]))
     d = np.diff(path, axis=0)[project_on_polyline(path, xy)[1]]
@@ -82,7 +84,10 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
                          "heading_minus_path_rad": round(float(path_err[sel].mean()), 3),
                          "heading_minus_bearing_rad": round(float(err[sel].mean()), 3),
                          "offset_m": round(float(offset[sel].mean()), 3)})
-    return {"bin_m": bin_m, "bins": rows}
+    per_goal = [{"goal": int(k), "steps": int((followed == k).sum()),
+                 "heading_minus_path_rad": round(float(path_err[followed == k].mean()), 3),
+                 "offset_m": round(float(offset[followed == k].mean()), 3)} for k in np.unique(followed)]
+    return {"bin_m": bin_m, "bins": rows, "per_goal": per_goal}
 
 
 def summarize(traces, goals, radius: float) -> dict:
@@ -129,6 +134,10 @@ def main(argv=None) -> int:
         for b in row["approach"]["bins"]:
             print(f"    {b['from_m']:4.1f}-{b['to_m']:4.1f} m: {b['heading_minus_path_rad']:+.3f} rad, "
                   f"{b['heading_minus_bearing_rad']:+.3f} rad, {b['offset_m']:+.2f} m ({b['steps']} steps)")
+        print("  per goal image followed (heading - path direction, offset from the path):")
+        for b in row["approach"]["per_goal"]:
+            print(f"    goal {b['goal']:2d}: {b['heading_minus_path_rad']:+.3f} rad, {b['offset_m']:+.2f} m "
+                  f"({b['steps']} steps)")
     if args.out:
         args.out.write_text(json.dumps({"traces": str(args.traces), "goals": str(args.goals),
                                         "radius_m": args.radius, "methods": result}, indent=1))

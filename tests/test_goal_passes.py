@@ -73,6 +73,9 @@ def test_approach_profile_bins_the_heading_error_by_the_distance_to_the_goal_fol
     by_bin = {b["from_m"]: b["heading_minus_bearing_rad"] for b in beside}
     assert -np.arctan2(0.5, 4.0) < by_bin[4.0] < -np.arctan2(0.5, 5.0)  # 0.5 m aside, 4-5 m out
     assert all(b["offset_m"] == pytest.approx(-0.5) and b["heading_minus_path_rad"] == 0.0 for b in beside)
+    per_goal = gp.approach_profile(poses[1:], goal_index[1:], [39], goals, path)["per_goal"]
+    assert [(g["goal"], g["steps"]) for g in per_goal] == [(0, 20), (1, 19)]  # x < 5 follows goal 0
+    assert all(g["offset_m"] == pytest.approx(-0.5) for g in per_goal)
     past = poses.copy()
     past[0, 39:45, 0] = 9.75 + 0.25 * np.arange(1, 7)  # drives on past the last goal: those steps are left out
     after = gp.approach_profile(past[:1], goal_index[:1], [45], goals, path, bin_m=1.0, max_m=6.0)
