@@ -9,7 +9,7 @@ it came closest. Per method: how many episodes came within ``--radius`` of the l
 passed it on its left. And the approach profile: over every step up to the closest approach to the last
 goal, binned by the distance to the goal image the loop followed then (``goal_index``), the mean heading
 minus the path's direction and minus the bearing to that goal (left > 0) and the mean signed offset, which
-shows where on each approach a loop turns away from its path.
+shows where on each approach a loop turns away from its path; and the same means per goal image followed.
 
     python experiments/goal_passes.py --traces runs/cl_C5visual_park_even/traces_park.npz \
         --goals runs/goals_even/goals_park_5m.npz --out runs/goal_passes_visual.json
@@ -27,6 +27,11 @@ import numpy as np
 
 def signed_offset(path_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Signed distance [...] of points xy [..., 2] to the polyline path_xy [M, 2]; left of its direction > 0."""
+    return _project(path_xy, xy)[0]
+
+
+def _project(path_xy: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(signed offset [...], left > 0; direction [..., 2] of the nearest segment) of points xy [..., 2]."""
     from feelwm_jax.geometry import project_on_polyline
 
     path = np.asarray(path_xy, np.float64)
@@ -35,7 +40,7 @@ def signed_offset(path_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
     d = path[seg + 1] - path[seg]
     r = xy - path[seg]
     side = np.sign(d[..., 0] * r[..., 1] - d[..., 1] * r[..., 0])
-    return np.where(side == 0, 1.0, side) * dist
+    return np.where(side == 0, 1.0, side) * dist, d
 
 
 def goal_passes(xy: np.ndarray, goals_xy: np.ndarray, path_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -48,10 +53,6 @@ def goal_passes(xy: np.ndarray, goals_xy: np.ndarray, path_xy: np.ndarray) -> tu
     return dist.min(0), signed_offset(path_xy, nearest)
 
 
-def wrap(angle):
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
-
-
 def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float = 0.5, max_m: float = 6.0) -> dict:
     """Steps of episodes (poses [E, T, >=6] (x, y, z, roll, pitch, yaw), goal_index [E, T], lengths [E]), each
     episode up to its closest approach to the last goal (what it drives after has no goal ahead), binned by
@@ -59,10 +60,9 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
     heading minus the path's direction at the nearest path point and minus the bearing to that goal (rad,
     wrapped, left > 0), and the mean signed offset from the path; and the same means per goal image followed
     ("per_goal": where along the route a loop turns)."""
-    from feelwm_jax.geometry import project_on_polyline
+    from feelwm_jax.geometry import wrap_angle
 
     poses, goal_index, gxy = np.asarray(poses, np.float64), np.asarray(goal_index), np.asarray(goals_xy, np.float64)
-    path = np.asarray(path_xy, np.float64)
     t = np.arange(poses.shape[1])[None]
     to_last = np.linalg.norm(poses[..., :2] - gxy[-1], axis=-1)
     to_last = np.where(t < np.asarray(lengths)[:, None], to_last, np.inf)
@@ -71,10 +71,9 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
     followed = np.clip(goal_index[keep], 0, len(gxy) - 1)
     goal = gxy[followed]
     dist = np.linalg.norm(goal - xy, axis=-1)
-    err = wrap(yaw - np.arctan2(goal[:, 1] - xy[:, 1], goal[:, 0] - xy[:, 0]))
-    d = np.diff(path, axis=0)[project_on_polyline(path, xy)[1]]
-    path_err = wrap(yaw - np.arctan2(d[:, 1], d[:, 0]))
-    offset = signed_offset(path_xy, xy)
+    err = wrap_angle(yaw - np.arctan2(goal[:, 1] - xy[:, 1], goal[:, 0] - xy[:, 0]))
+    offset, d = _project(path_xy, xy)
+    path_err = wrap_angle(yaw - np.arctan2(d[:, 1], d[:, 0]))
     edges = np.arange(0.0, max_m + 1e-9, bin_m)
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
