@@ -22,16 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from feelwm_jax.geometry import wrap_angle
+
 
 def goal_similarity(tokens: jax.Array, goal: jax.Array, eps: float = 1e-8) -> jax.Array:
     """tokens [..., N, E], goal [N, E] -> mean per-patch cosine [...]."""
     num = jnp.sum(tokens * goal, axis=-1)
     den = jnp.linalg.norm(tokens, axis=-1) * jnp.linalg.norm(goal, axis=-1)
     return jnp.mean(num / jnp.maximum(den, eps), axis=-1)
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def ranking_counts(tokens: np.ndarray, poses: np.ndarray, goal_indices, near_m: float = 1.0,
@@ -47,7 +45,7 @@ def ranking_counts(tokens: np.ndarray, poses: np.ndarray, goal_indices, near_m: 
     wins = pairs = hits = goals = 0.0
     for row, g in zip(sims, goal_indices, strict=True):
         dist = np.linalg.norm(poses[:, :2] - poses[g, :2], axis=1)
-        near = (dist < near_m) & (np.abs(_wrap(poses[:, 2] - poses[g, 2])) < near_yaw)
+        near = (dist < near_m) & (np.abs(wrap_angle(poses[:, 2] - poses[g, 2])) < near_yaw)
         near[g] = False
         if groups is not None:
             near &= groups != groups[g]
