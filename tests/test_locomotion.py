@@ -45,12 +45,12 @@ def test_trot_in_place_forward_and_turning(world):
     # Upright throughout: the trunk tilts <= 8 deg (measured; 22-28 deg when the feet were levelled in pitch and
     # roll, see TrotConfig.level_pitch), so up > 0.97 (14 deg); a fall is > 60.
     pos, yaw, up = _drive(world, (0.5, 0.0, 0.0), 10.0)
-    # Walks forward at the asked speed: measured 4.15 m in 10 s (ramped in over 1 s); 3.3 m without the speed
+    # Walks forward at the asked speed: measured 4.38 m in 10 s (ramped in over 1 s); 3.3 m without the speed
     # integral (TrotConfig.speed_ki = 0), when the trunk made 0.37 m/s of 0.5 asked.
     assert up > 0.97 and pos[-1, 0] > 3.8
     pos, _, _ = _drive(world, (0.5, 0.0, 0.0), 16.0)
     at_5m = int(np.argmax(pos[:, 0] > 5.0))
-    assert pos[at_5m, 0] > 5.0 and np.abs(pos[:at_5m + 1, 1]).max() < 0.3  # 5 m straight (measured: 0.24 m off)
+    assert pos[at_5m, 0] > 5.0 and np.abs(pos[:at_5m + 1, 1]).max() < 0.3  # 5 m straight (measured: 0.28 m off)
     _, yaw, up = _drive(world, (0.0, 0.0, 0.8), 8.0)
     assert up > 0.97 and yaw[-1] > 3.0  # a positive yaw-rate command turns left (measured 5.8 rad in 8 s)
     _, yaw, up = _drive(world, (0.3, 0.0, -0.5), 8.0)

@@ -87,12 +87,13 @@ class TrotConfig:
     duty: float = 0.6  # stance share of a cycle
     swing_height_m: float = 0.12  # foot clearance at mid-swing (0.08 tripped on the forest's roots: 2.1 falls/min)
     stand_height_m: float = 0.529  # foot centres below the trunk origin in the horizontal frame (the keyframe)
-    raibert_gain: float = 0.05  # s: touchdown shift per m/s of velocity error
+    # s: touchdown shift per m/s of velocity error. Measured (flat, 0.8 m/s asked; 10 deg up in MJX): 0.05 RMS 0.115,
+    # 0.03 0.093, 0.02 0.085; 0 (no shift) 0.077 but rolled over walking up 10 deg, where 0.03 and 0.05 walk.
+    raibert_gain: float = 0.03
     step_limit_m: float = 0.15  # clip of the Raibert shift
     # Stride boost per unit of velocity shortfall (cmd - measured), per axis, and the stride's feed-forward share
     # of the command. With the speed integral below these are 0.5 and 1.0 (without it 1.0 and 1.2): measured
-    # (benchmarks/README.md, locomotion), the old pair with the integral fell at 0.8 m/s; the stride is as long
-    # as this trot can take, and the trunk tops out near 0.63 m/s however it is pushed.
+    # (benchmarks/README.md, locomotion), the old pair with the integral fell at 0.8 m/s.
     velocity_gain: float = 0.5
     stride_scale: float = 1.0
     yaw_gain: float = 1.0  # the same for the yaw rate
@@ -180,9 +181,12 @@ def trot_control(cfg: TrotConfig, t, quat, vel_body, gyro, cmd):
     t_st = cfg.duty * cfg.period_s
     s_st = phase / cfg.duty
     s_sw = (phase - cfg.duty) / (1.0 - cfg.duty)
-    stance_xy = nominal + (0.5 - s_st)[:, None] * u_cmd * t_st
-    lift = nominal - 0.5 * u_cmd * t_st
+    # The Raibert shift moves the touchdown point, and the stance target starts there and fades it out by
+    # lift-off: a stance that began at the unshifted point jumped by the shift at touchdown and braked the trunk
+    # (0.63 m/s at most, asked 0.8; benchmarks/README.md, locomotion).
     shift = jnp.clip(cfg.raibert_gain * (u_meas - u_cmd), -cfg.step_limit_m, cfg.step_limit_m)
+    stance_xy = nominal + (0.5 - s_st)[:, None] * u_cmd * t_st + (1.0 - s_st)[:, None] * shift
+    lift = nominal - 0.5 * u_cmd * t_st
     land = nominal + 0.5 * u_cmd * t_st + shift
     blend = (0.5 - 0.5 * jnp.cos(jnp.pi * jnp.clip(s_sw, 0.0, 1.0)))[:, None]
     swing_xy = lift + blend * (land - lift)
