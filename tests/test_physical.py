@@ -12,7 +12,14 @@ import pytest
 
 from feelwm_jax import config, model
 from feelwm_jax.eval.models import LoadedModel
-from feelwm_jax.eval.physical import MIN_SAMPLES, evaluate_physical, physical_scores, summarize_groups
+from feelwm_jax.eval.physical import (
+    MIN_SAMPLES,
+    compare_seeds,
+    evaluate_physical,
+    physical_scores,
+    summarize_groups,
+    table_markdown,
+)
 from recorded import write_small_dataset
 
 NAMES = ["roughness", "slip"]
@@ -53,6 +60,38 @@ def test_groups_average_over_seeds():
     g = summarize_groups({"a": a, "b": b}, {"full": ["a", "b"]})["full"]
     assert g["within"]["r2_mean"]["mean"] == pytest.approx(0.5, abs=0.01) and g["within"]["r2_mean"]["n"] == 2
     assert g["by_lead"]["1"]["r2"]["slip"]["std"] == pytest.approx(0.5)
+
+
+def _tagged(scores, variant, seed):
+    return {**scores, "variant": variant, "train_seed": seed}
+
+
+def _scored(pred_of):
+    rows = _rows(pred_of)
+    rows["logit"] = rows["pred"][..., 0]  # the risk follows the predicted roughness: noise lowers the AUC too
+    return physical_scores(rows, NAMES, 1.0)
+
+
+def test_seed_comparison_pairs_by_seed_and_names_the_leads_where_the_claim_fails():
+    perfect = _scored(lambda t: t)
+    noisy = _scored(lambda t: t + np.random.default_rng(1).normal(size=t.shape))
+    # seed 0: full perfect, noprop noisy (full above everywhere); seed 1: full worse than noprop at the last lead
+    worse_late = _scored(lambda t: np.concatenate(
+        [t[:, :3], t[:, 3:] + 3 * np.random.default_rng(2).normal(size=t[:, 3:].shape)], 1))
+    results = {"f0": _tagged(perfect, "full", 0), "n0": _tagged(noisy, "noprop", 0),
+               "f1": _tagged(worse_late, "full", 1), "n1": _tagged(noisy, "noprop", 1),
+               "f2": _tagged(perfect, "full", 2)}  # seed 2 has no w/o-proprio partner: not paired
+    cmp = compare_seeds(results)
+    assert cmp["seeds"] == [0, 1] and not cmp["holds"]
+    p0, p1 = cmp["pairs"]
+    assert p0["better"] == "f0" and p0["than"] == "n0" and p0["above"] == {"r2_mean": 4, "auc": 4}
+    assert p0["within"]["r2_mean"] == pytest.approx(1.0 - noisy["within"]["r2_mean"])
+    assert p1["not_above"] == {"r2_mean": ["2"], "auc": ["2"]} and p1["above"]["r2_mean"] == 3
+    assert compare_seeds({"f0": results["f0"], "n0": results["n0"]})["holds"]
+    assert compare_seeds({"f0": results["f0"], "f2": results["f2"]}) is None
+    md = table_markdown({"checkpoints": results, "groups": summarize_groups(results, {"full": ["f0", "f1"]}),
+                         "seed_comparison": cmp})
+    assert "| 1 |" in md and "does not hold" in md and "3/4" in md
 
 
 @pytest.fixture(scope="module")
@@ -99,4 +138,5 @@ def test_experiment_trains_two_variants_on_two_seeds_and_writes_the_figure(datas
     assert first["horizon_steps"] == 12 and first["trained_horizon_steps"] == 8 and first["train_seed"] in (0, 1)
     assert (out / "physical_future.png").stat().st_size > 10_000
     assert "| full | 2 |" in (out / "physical.md").read_text()
+    assert result["seed_comparison"]["seeds"] == [0, 1] and len(result["seed_comparison"]["pairs"]) == 2
     assert (tmp_path / "runs" / "seed1" / "noprop" / "summary.json").exists()

@@ -13,7 +13,8 @@ R^2 is 1 - SS_res / SS_tot with SS_tot about the mean of the scored targets, so 
 A lead time with fewer than ``MIN_SAMPLES`` real steps (or with one label class, for the AUC) scores None.
 The rollout may run past the training horizon H (``horizon`` here): the model's parameters do not depend on H.
 ``dataset_physical`` does it for a trained checkpoint on its dataset's validation split; ``summarize_groups``
-gives mean and std over checkpoints of one variant (the paper's three seeds).
+gives mean and std over checkpoints of one variant (the paper's three seeds), ``compare_seeds`` checks the
+paper's claim per seed (Feel-WM above Feel-WM w/o proprio at every lead time).
 """
 
 from __future__ import annotations
@@ -153,6 +154,39 @@ def summarize_groups(results: dict[str, dict], groups: dict[str, list[str]]) -> 
     return out
 
 
+def compare_seeds(results: dict[str, dict], better: str = "full", than: str = "noprop") -> dict | None:
+    """The paper's Fig. 3 claim checked per seed: checkpoints of variant ``better`` and ``than`` paired by their
+    training seed; per pair and lead time (the leads both score), ``better``'s mean R^2 and AUC minus ``than``'s.
+    "holds" is true when ``better`` is above at every lead on every paired seed, for R^2 and for AUC alike
+    (a lead either side cannot score counts as not above). None when no seed has both variants."""
+
+    def by_seed(variant):
+        return {r["train_seed"]: (name, r) for name, r in results.items() if r["variant"] == variant}
+
+    a, b = by_seed(better), by_seed(than)
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+
+    def diff(x, y):
+        return None if x is None or y is None else float(x - y)
+
+    pairs = []
+    for seed in seeds:
+        (name_a, ra), (name_b, rb) = a[seed], b[seed]
+        leads = sorted(set(ra["by_lead"]) & set(rb["by_lead"]), key=float)
+        rows = {lead: {"r2_mean": diff(ra["by_lead"][lead]["r2_mean"], rb["by_lead"][lead]["r2_mean"]),
+                       "auc": diff(ra["by_lead"][lead]["auc"], rb["by_lead"][lead]["auc"])} for lead in leads}
+        above = {k: [lead for lead, d in rows.items() if d[k] is not None and d[k] > 0] for k in ("r2_mean", "auc")}
+        pairs.append({"seed": seed, "better": name_a, "than": name_b, "leads": len(leads), "by_lead": rows,
+                      "above": {k: len(v) for k, v in above.items()},
+                      "not_above": {k: [lead for lead in leads if lead not in v] for k, v in above.items()},
+                      "within": {k: diff(ra["within"][k], rb["within"][k]) for k in ("r2_mean", "auc")},
+                      "beyond": {k: diff(ra["beyond"][k], rb["beyond"][k]) for k in ("r2_mean", "auc")}})
+    holds = all(p["leads"] > 0 and not p["not_above"]["r2_mean"] and not p["not_above"]["auc"] for p in pairs)
+    return {"better": better, "than": than, "seeds": seeds, "pairs": pairs, "holds": holds}
+
+
 # ----------------------------------------------------------------------------------------------
 # ``feelwm eval physical``: several checkpoints, grouped by variant, written to a folder
 
@@ -195,6 +229,7 @@ def evaluate_physical(models: dict, out, horizon: int | None = None, batches: in
     for name, r in result["checkpoints"].items():
         groups.setdefault(r["variant"], []).append(name)
     result["groups"] = summarize_groups(result["checkpoints"], groups)
+    result["seed_comparison"] = compare_seeds(result["checkpoints"])
     write()
     plot_physical(result, out / "physical_future.png")
     (out / "physical.md").write_text(table_markdown(result))
@@ -216,6 +251,20 @@ def table_markdown(result: dict) -> str:
         w, b = g["within"], g["beyond"]
         lines.append(f"| {variant} | {len(g['checkpoints'])} | {_fmt(w['r2_mean'])} | {_fmt(b['r2_mean'])} | "
                      f"{_fmt(w['auc'])} | {_fmt(b['auc'])} |")
+    cmp = result.get("seed_comparison")
+    if cmp:
+        lines += ["", f"{cmp['better']} minus {cmp['than']}, paired by training seed (above: lead times where "
+                  f"{cmp['better']} is higher):", "",
+                  f"| seed | R^2 (<= {hp:g} s) | R^2 (> {hp:g} s) | AUC (<= {hp:g} s) | AUC (> {hp:g} s) | "
+                  "R^2 above | AUC above | leads not above (R^2; AUC) |", "|---|---|---|---|---|---|---|---|"]
+        for p in cmp["pairs"]:
+            d = [("-" if v is None else f"{v:+.3f}") for v in (p["within"]["r2_mean"], p["beyond"]["r2_mean"],
+                                                               p["within"]["auc"], p["beyond"]["auc"])]
+            miss = "; ".join(" ".join(f"{x} s" for x in p["not_above"][k]) or "none" for k in ("r2_mean", "auc"))
+            lines.append(f"| {p['seed']} | {' | '.join(d)} | {p['above']['r2_mean']}/{p['leads']} | "
+                         f"{p['above']['auc']}/{p['leads']} | {miss} |")
+        lines += ["", f"Claim ({cmp['better']} above {cmp['than']} in R^2 and AUC at every lead time on every seed): "
+                  + ("holds" if cmp["holds"] else "does not hold")]
     return "\n".join(lines) + "\n"
 
 
