@@ -89,6 +89,8 @@ def test_seed_comparison_pairs_by_seed_and_names_the_leads_where_the_claim_fails
     assert p1["not_above"] == {"r2_mean": ["2"], "auc": ["2"]} and p1["above"]["r2_mean"] == 3
     assert compare_seeds({"f0": results["f0"], "n0": results["n0"]})["holds"]
     assert compare_seeds({"f0": results["f0"], "f2": results["f2"]}) is None
+    twice = compare_seeds({**results, "f0b": _tagged(noisy, "full", 0)})  # seed 0 twice: which full is its pair?
+    assert twice["seeds"] == [1] and twice["ambiguous_seeds"] == [0]
     md = table_markdown({"checkpoints": results, "groups": summarize_groups(results, {"full": ["f0", "f1"]}),
                          "seed_comparison": cmp})
     assert "| 1 |" in md and "does not hold" in md and "3/4" in md

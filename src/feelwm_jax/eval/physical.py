@@ -158,13 +158,20 @@ def compare_seeds(results: dict[str, dict], better: str = "full", than: str = "n
     """The paper's Fig. 3 claim checked per seed: checkpoints of variant ``better`` and ``than`` paired by their
     training seed; per pair and lead time (the leads both score), ``better``'s mean R^2 and AUC minus ``than``'s.
     "holds" is true when ``better`` is above at every lead on every paired seed, for R^2 and for AUC alike
-    (a lead either side cannot score counts as not above). None when no seed has both variants."""
+    (a lead either side cannot score counts as not above). None when no seed has exactly one checkpoint of each."""
 
     def by_seed(variant):
-        return {r["train_seed"]: (name, r) for name, r in results.items() if r["variant"] == variant}
+        found: dict[int, list] = {}
+        for name, r in results.items():
+            if r["variant"] == variant:
+                found.setdefault(r["train_seed"], []).append((name, r))
+        return found
 
     a, b = by_seed(better), by_seed(than)
-    seeds = sorted(set(a) & set(b))
+    both = set(a) & set(b)
+    # a seed with two checkpoints of one variant (say two step counts) has no single partner: named, not paired
+    ambiguous = sorted(s for s in both if len(a[s]) > 1 or len(b[s]) > 1)
+    seeds = sorted(both - set(ambiguous))
     if not seeds:
         return None
 
@@ -173,18 +180,18 @@ def compare_seeds(results: dict[str, dict], better: str = "full", than: str = "n
 
     pairs = []
     for seed in seeds:
-        (name_a, ra), (name_b, rb) = a[seed], b[seed]
+        ((name_a, ra),), ((name_b, rb),) = a[seed], b[seed]
         leads = sorted(set(ra["by_lead"]) & set(rb["by_lead"]), key=float)
-        rows = {lead: {"r2_mean": diff(ra["by_lead"][lead]["r2_mean"], rb["by_lead"][lead]["r2_mean"]),
-                       "auc": diff(ra["by_lead"][lead]["auc"], rb["by_lead"][lead]["auc"])} for lead in leads}
-        above = {k: [lead for lead, d in rows.items() if d[k] is not None and d[k] > 0] for k in ("r2_mean", "auc")}
+        rows = {lead: {k: diff(ra["by_lead"][lead][k], rb["by_lead"][lead][k]) for k in ("r2_mean", "auc")}
+                for lead in leads}
+        not_above = {k: [lead for lead, d in rows.items() if d[k] is None or d[k] <= 0] for k in ("r2_mean", "auc")}
         pairs.append({"seed": seed, "better": name_a, "than": name_b, "leads": len(leads), "by_lead": rows,
-                      "above": {k: len(v) for k, v in above.items()},
-                      "not_above": {k: [lead for lead in leads if lead not in v] for k, v in above.items()},
+                      "above": {k: len(leads) - len(v) for k, v in not_above.items()}, "not_above": not_above,
                       "within": {k: diff(ra["within"][k], rb["within"][k]) for k in ("r2_mean", "auc")},
                       "beyond": {k: diff(ra["beyond"][k], rb["beyond"][k]) for k in ("r2_mean", "auc")}})
     holds = all(p["leads"] > 0 and not p["not_above"]["r2_mean"] and not p["not_above"]["auc"] for p in pairs)
-    return {"better": better, "than": than, "seeds": seeds, "pairs": pairs, "holds": holds}
+    return {"better": better, "than": than, "seeds": seeds, "ambiguous_seeds": ambiguous, "pairs": pairs,
+            "holds": holds}
 
 
 # ----------------------------------------------------------------------------------------------
