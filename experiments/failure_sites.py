@@ -5,8 +5,9 @@ The closed-loop report says how many episodes collided or rolled over; the fores
 (README, issue 13) also needed where (how many inside one box of the map), when (mean failure time), how fast
 the loop drove (traced path length over duration), when it reached the site (first step with x >= a line)
 and the predicted risk of the executed plans from then on (``plan_info``'s ``plan_risk``). This computes those
-per method from a closed-loop run's ``metrics.json`` (each episode's end and first failure: kind, time,
-position) and ``traces_ROUTE.npz`` (poses, plan_info), so that such a table names a command.
+per method from a closed-loop run's ``metrics.json`` (each episode's end and first failure: kind, time) and
+``traces_ROUTE.npz`` (poses, plan_info; a failure's position is the episode's last traced pose), so that such
+a table names a command.
 
     python experiments/failure_sites.py --run runs/cl_C5r_forest45_lam --route forest \\
         --site 43 46.5 16.3 18.6 --reach-x 42.8 --kind collision --out runs/sites_forest.json
@@ -82,7 +83,7 @@ def site_summary(per_episode: list[dict], traces: dict, site=None, reach_x: floa
         if row.get("end") == "failure" and f:
             m["failures"][f["kind"]] = m["failures"].get(f["kind"], 0) + 1
             if kind is None or f["kind"] == kind:
-                x, y = (f["x"], f["y"]) if f.get("x") is not None else tuple(xy[-1])
+                x, y = (float(v) for v in xy[-1])  # where it ended: the last traced pose
                 m["counted"].append({"time": float(f["time"]), "at_site": site is not None and in_box(x, y, site)})
     summary = {}
     for name, m in out.items():
