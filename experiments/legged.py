@@ -9,9 +9,9 @@ rough route set with image goals, the ANYmal-C-class robot under the non-learned
 Every stage reuses what a previous run finished: the collection resumes into OUT/episodes (``feelwm
 collect``), the dataset is built once into OUT/ds, each variant trains into OUT/models/<variant> (reused when
 finished with the same step count), and the report (OUT/report: success, progress, rollover rate, yaw
-vibration per route, with the reference controllers) is rewritten after every route. The paper's legged
-experiment: 815 training trajectories; 11 environments, 20 episodes each; smooth routes SR 52.5 -> 78.3 %,
-rollovers 33.3 -> 12.5 %; rough 31.0 -> 44.0 %, 51.0 -> 37.0 % (visual-only -> Feel-WM).
+vibration per route, with the reference controllers) is rewritten after every route, the rough set's first.
+The paper's legged experiment: 815 training trajectories; 11 environments, 20 episodes each; smooth routes
+SR 52.5 -> 78.3 %, rollovers 33.3 -> 12.5 %; rough 31.0 -> 44.0 %, 51.0 -> 37.0 % (visual-only -> Feel-WM).
 """
 
 from __future__ import annotations
@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     try:
         mesh = worlds_mesh(args)
-        routes = routes_for(args.smooth + args.rough, args.until_goal, args.from_goal)
+        # the rough set first: the comparison's target is on it, and the report is rewritten after every route
+        routes = routes_for(args.rough + args.smooth, args.until_goal, args.from_goal)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
