@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.schema import ALL_FAILURES
+
 
 def in_box(x: float, y: float, box) -> bool:
     """Whether (x, y) lies in box (x0, x1, y0, y1), edges included."""
@@ -49,6 +51,21 @@ def episode_figures(xy: np.ndarray, start_xy: np.ndarray, dt: float, risk: np.nd
             r = r[np.isfinite(r)]
             out["risk_after_reach"] = float(r.mean()) if r.size else None
     return out
+
+
+def _first_failure(row: dict) -> dict | None:
+    """An episode row's first failure {kind, time}: ``first_failure``. A metrics.json written before 2026-12-23
+    lost it (the metrics' boolean ``failure`` overwrote it): there the kind is the failure booleans that are
+    true (joined by '+') and the time the episode's duration, as its trace ends at the failure."""
+    if "first_failure" in row:
+        return row["first_failure"]
+    if row.get("end") != "failure":
+        return None
+    kinds = [k for k in ALL_FAILURES if row.get(k) is True]
+    if not kinds or "duration" not in row:
+        raise ValueError(f"episode {row.get('method')!r} {row.get('episode')} ended in a failure, but its row "
+                         "has neither first_failure nor failure booleans and a duration")
+    return {"kind": "+".join(kinds), "time": float(row["duration"])}
 
 
 def _mean(values) -> float | None:
@@ -79,7 +96,7 @@ def site_summary(per_episode: list[dict], traces: dict, site=None, reach_x: floa
         m = out.setdefault(row["method"], {"episodes": 0, "failures": {}, "counted": [], "figures": []})
         m["episodes"] += 1
         m["figures"].append(fig)
-        f = row.get("failure")
+        f = _first_failure(row)
         if row.get("end") == "failure" and f:
             m["failures"][f["kind"]] = m["failures"].get(f["kind"], 0) + 1
             if kind is None or f["kind"] == kind:
@@ -143,7 +160,11 @@ def main(argv=None) -> int:
         return 2
     with np.load(traces_path) as z:
         traces = {k: z[k] for k in z.files}
-    summary = site_summary(routes[args.route]["per_episode"], traces, args.site, args.reach_x, args.kind)
+    try:
+        summary = site_summary(routes[args.route]["per_episode"], traces, args.site, args.reach_x, args.kind)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(format_table(summary, args.site, args.reach_x))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

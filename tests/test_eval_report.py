@@ -152,6 +152,7 @@ def test_metrics_json_round_trips(report, results):
         assert len(r["per_episode"]) == len(res.traces)
         for ep, t in zip(r["per_episode"], res.traces, strict=True):
             assert (ep["method"], ep["episode"], ep["end"]) == (t.method, t.episode, t.end)
+            assert ep["first_failure"] == t.failure and ep["failure"] == (t.end == "failure")  # kind, time, x, y
             for k, v in t.metrics.items():
                 assert ep[k] == (pytest.approx(v) if isinstance(v, float) else v), (k, t.method, t.episode)
     forest = data["routes"][0]["aggregate"]

@@ -45,7 +45,8 @@ def run(tmp_path_factory):
                {"kind": "rollover", "time": 2.0, "x": 2.0, "y": 2.0}),
     ]
     write_traces(SimpleNamespace(traces=traces), out / "traces_forest.npz")
-    rows = [{"method": t.method, "episode": t.episode, "end": t.end, "failure": t.failure} for t in traces]
+    rows = [{"method": t.method, "episode": t.episode, "end": t.end, "failure": t.end == "failure",
+             "first_failure": t.failure} for t in traces]  # as RouteResult.to_json writes them
     (out / "metrics.json").write_text(json.dumps({"routes": [{"route": "forest", "per_episode": rows}]}))
     return out
 
@@ -68,6 +69,15 @@ def test_summary_counts_the_failures_in_the_box_and_the_figures_after_the_reach(
     every = fs.site_summary(rows, traces, site=(0.0, 10.0, 1.0, 3.0))
     assert every["B"]["counted"] == 1 and every["B"]["counted_at_site"] == 1  # any kind: the rollover counts
     assert every["A"]["counted_at_site"] == 0 and every["A"]["reached"] is None
+    # a metrics.json written before 2026-12-23 (its boolean "failure" overwrote the kinds): the kind from the
+    # booleans, the time from the duration (here 0.1 s past the failure, as a trace's last step can be)
+    old = [{**{k: v for k, v in r.items() if k != "first_failure"}, **({r["first_failure"]["kind"]: True,
+            "duration": r["first_failure"]["time"] + 0.1} if r["first_failure"] else {})} for r in rows]
+    legacy = fs.site_summary(old, traces, site=(4.5, 5.5, -0.5, 0.5), kind="collision")
+    assert legacy["A"]["counted_at_site"] == 1 and legacy["A"]["counted_time_mean_s"] == pytest.approx(4.1)
+    assert legacy["B"]["failures_by_kind"] == {"rollover": 1}
+    with pytest.raises(ValueError, match="neither first_failure"):
+        fs.site_summary([{"method": "A", "episode": 0, "end": "failure", "failure": True}], traces)
 
 
 def test_cli_writes_the_table_and_json_and_refuses_bad_input(run, tmp_path, capsys):

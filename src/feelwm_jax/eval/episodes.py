@@ -65,9 +65,10 @@ class RouteResult:
             "time_limit_s": self.route_spec.time_limit_s, "length_m": self.route_spec.length}
         return {"route": self.route, **spec, "episodes": self.episodes, "methods": self.methods, "info": self.info,
                 "aggregate": self.aggregate,
+                # first_failure: the metrics' own "failure" (a bool) would overwrite the dict under that key
                 "per_episode": [{"method": t.method, "episode": t.episode, "world": t.world, "end": t.end,
-                                 "failure": t.failure, "start_pose": [float(v) for v in t.start_pose],
-                                 **t.metrics} for t in self.traces]}
+                                 "start_pose": [float(v) for v in t.start_pose], **t.metrics,
+                                 "first_failure": t.failure} for t in self.traces]}
 
 
 def start_poses(route, episodes: int, seed: int, lateral_m: float, yaw_rad: float) -> np.ndarray:
