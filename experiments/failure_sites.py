@@ -99,7 +99,7 @@ def site_summary(per_episode: list[dict], traces: dict, site=None, reach_x: floa
         f = _first_failure(row)
         if row.get("end") == "failure" and f:
             m["failures"][f["kind"]] = m["failures"].get(f["kind"], 0) + 1
-            if kind is None or f["kind"] == kind:
+            if kind is None or kind in f["kind"].split("+"):  # "rollover+fall" (an older file) is a rollover
                 x, y = (float(v) for v in xy[-1])  # where it ended: the last traced pose
                 m["counted"].append({"time": float(f["time"]), "at_site": site is not None and in_box(x, y, site)})
     summary = {}

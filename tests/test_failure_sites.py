@@ -76,6 +76,9 @@ def test_summary_counts_the_failures_in_the_box_and_the_figures_after_the_reach(
     legacy = fs.site_summary(old, traces, site=(4.5, 5.5, -0.5, 0.5), kind="collision")
     assert legacy["A"]["counted_at_site"] == 1 and legacy["A"]["counted_time_mean_s"] == pytest.approx(4.1)
     assert legacy["B"]["failures_by_kind"] == {"rollover": 1}
+    old[3]["fall"] = True  # B's rollover also fell: it still counts as a rollover
+    both = fs.site_summary(old, traces, kind="rollover")["B"]
+    assert both["failures_by_kind"] == {"rollover+fall": 1} and both["counted"] == 1
     with pytest.raises(ValueError, match="neither first_failure"):
         fs.site_summary([{"method": "A", "episode": 0, "end": "failure", "failure": True}], traces)
 
