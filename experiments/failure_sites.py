@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.geometry import polyline_length
 from feelwm_jax.schema import ALL_FAILURES
 
 
@@ -39,7 +40,7 @@ def episode_figures(xy: np.ndarray, start_xy: np.ndarray, dt: float, risk: np.nd
     if len(xy) == 0:
         raise ValueError("an episode with no traced steps")
     path = np.concatenate([np.asarray(start_xy, np.float64)[None], np.asarray(xy, np.float64)])
-    out = {"speed": float(np.hypot(*np.diff(path, axis=0).T).sum() / (len(xy) * dt)),
+    out = {"speed": float(polyline_length(path)) / (len(xy) * dt),
            "reach_time": None, "risk_after_reach": None}
     if reach_x is None:
         return out
@@ -97,7 +98,7 @@ def site_summary(per_episode: list[dict], traces: dict, site=None, reach_x: floa
         m["episodes"] += 1
         m["figures"].append(fig)
         f = _first_failure(row)
-        if row.get("end") == "failure" and f:
+        if f:
             m["failures"][f["kind"]] = m["failures"].get(f["kind"], 0) + 1
             if kind is None or kind in f["kind"].split("+"):  # "rollover+fall" (an older file) is a rollover
                 x, y = (float(v) for v in xy[-1])  # where it ended: the last traced pose

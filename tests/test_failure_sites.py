@@ -3,12 +3,11 @@
 import json
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from feelwm_jax.eval.episodes import EpisodeTrace
+from feelwm_jax.eval.episodes import EpisodeTrace, RouteResult
 from feelwm_jax.eval.report import write_traces
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
@@ -18,6 +17,7 @@ DT = 0.1
 
 
 def _trace(method, episode, xs, ys, risk, end="timeout", failure=None):
+    """An episode with the metrics' boolean "failure" that to_json writes beside first_failure."""
     n = len(xs)
     poses = np.zeros((n, 6), np.float32)
     poses[:, 0], poses[:, 1] = xs, ys
@@ -25,7 +25,8 @@ def _trace(method, episode, xs, ys, risk, end="timeout", failure=None):
     info[:, 1] = risk
     return EpisodeTrace(method=method, episode=episode, world=0, start_pose=np.array([0.0, 0.0, 0.0]),
                         poses=poses, acc_z=np.zeros(n * 10), goal_index=np.zeros(n, np.int32),
-                        actions=np.zeros((n, 4), np.float32), end=end, failure=failure, metrics={},
+                        actions=np.zeros((n, 4), np.float32), end=end, failure=failure,
+                        metrics={"failure": end == "failure"},
                         plan_info=info)
 
 
@@ -44,10 +45,9 @@ def run(tmp_path_factory):
         _trace("B", 1, xs[:20], 0 * xs[:20] + 2.0, ramp[:20], "failure",
                {"kind": "rollover", "time": 2.0, "x": 2.0, "y": 2.0}),
     ]
-    write_traces(SimpleNamespace(traces=traces), out / "traces_forest.npz")
-    rows = [{"method": t.method, "episode": t.episode, "end": t.end, "failure": t.end == "failure",
-             "first_failure": t.failure} for t in traces]  # as RouteResult.to_json writes them
-    (out / "metrics.json").write_text(json.dumps({"routes": [{"route": "forest", "per_episode": rows}]}))
+    result = RouteResult("forest", [], 2, traces, {}, goals=None)  # to_json reads neither goals nor aggregate
+    write_traces(result, out / "traces_forest.npz")
+    (out / "metrics.json").write_text(json.dumps({"routes": [result.to_json()]}))
     return out
 
 
