@@ -68,3 +68,30 @@ def test_exploratory_actions_are_finite_and_within_limits():
     assert np.abs(np.diff(v, axis=0)).max() < 0.5
     with pytest.raises(ValueError, match="mode_probs"):
         ExploreConfig(mode_probs=(0.5, 0.5, 0.0))
+
+
+def test_line_offset_steers_follow_segments_to_the_side_it_draws():
+    import jax
+
+    from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
+    from feelwm_jax.sim.explore import ExploreConfig, explore_action, init_policy_batch
+
+    env = RoughTerrainEnv(EnvConfig(start="forest"), num_worlds=8)
+    state = BatchedEnv(env).reset_keys(jax.random.key(0))
+    state.info["time"] = state.info["time"] + 1.0
+    follow = dict(mode_probs=(1.0, 0.0, 0.0, 0.0), heading_noise=0.0)
+    on_line = ExploreConfig(**follow)
+    beside = ExploreConfig(**follow, line_offset=3.0)
+    pstate = init_policy_batch(jax.random.key(3), 8)
+    a0, p0 = jax.jit(jax.vmap(lambda p, s: explore_action(env, on_line, p, s)))(pstate, state)
+    a1, p1 = jax.jit(jax.vmap(lambda p, s: explore_action(env, beside, p, s)))(pstate, state)
+    off = np.asarray(p1["offset"])
+    assert np.all(np.asarray(p0["offset"]) == 0) and np.all(np.abs(off) <= 3.0) and off.std() > 0.5
+    # A point 1.5-3 m to the left (offset > 0) of the line 1.5 m ahead turns the robot left, and to the right
+    # the other way; the starts' 0.5 m / 0.35 rad noise cannot flip that.
+    far = np.abs(off) > 1.5
+    assert far.sum() >= 2
+    turn = np.asarray(a1)[:, 2] - np.asarray(a0)[:, 2]
+    assert np.all(np.sign(turn[far]) == np.sign(off[far]))
+    with pytest.raises(ValueError, match="line_offset"):
+        ExploreConfig(line_offset=-1.0)

@@ -12,6 +12,7 @@ from feelwm_jax.data import collect as collect_mod
 from feelwm_jax.data.dataset import DatasetError, build_dataset
 from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
 from feelwm_jax.data.import_tartandrive import import_runs
+from feelwm_jax.sim.explore import ExploreConfig
 from feelwm_jax.sim.routes import list_routes
 from feelwm_jax.sim.spec import SpecError
 from feelwm_jax.sim.world import ROBOTS
@@ -143,9 +144,12 @@ def cmd_collect(args) -> int:
                     ("--chunk-seconds", args.chunk_seconds)):
         if v <= 0:
             raise UserError(f"{name} must be positive, got {v}")
+    if args.line_offset < 0:
+        raise UserError(f"--line-offset must be >= 0 m, got {args.line_offset}")
     try:
         s = collect_mod.collect(args.out, args.episodes, args.seconds, route=args.route, robot=args.robot,
-                                num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds)
+                                num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds,
+                                explore=ExploreConfig(line_offset=args.line_offset))
     except (collect_mod.CollectError, SpecError) as e:
         raise UserError(str(e)) from e
     run = s["this_run"]
@@ -170,6 +174,9 @@ def _register_collect(add) -> None:
     c.add_argument("--out", required=True, help="folder of episode_NNNNN.mcap files (rerun to resume)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--chunk-seconds", type=float, default=2.0, help="simulated seconds per compiled chunk")
+    c.add_argument("--line-offset", type=float, default=0.0,
+                   help="m: follow and wander segments track the reference line shifted sideways by up to this "
+                        "(drawn per segment), for data at the off-line states a closed loop visits")
     c.set_defaults(func=cmd_collect)
 
 

@@ -30,7 +30,7 @@ from feelwm_jax.data import mcap_io
 from feelwm_jax.data.mcap_io import EpisodeError, EpisodeRecord
 from feelwm_jax.schema import ROBOTS, robot_schema
 from feelwm_jax.sim.env import BatchedEnv, EnvConfig, RoughTerrainEnv
-from feelwm_jax.sim.explore import ExploreConfig, init_policy_batch, make_drive_chunk
+from feelwm_jax.sim.explore import ExploreConfig, explore_action, init_policy_batch, make_drive_chunk
 
 EPISODE_GLOB = "episode_*.mcap"
 _EPISODE_RE = re.compile(r"^episode_(\d{5,})\.mcap$")
@@ -147,12 +147,13 @@ def episode_record(steps: dict, meta: dict, control_dt: float, substeps: int, ep
 
 
 @lru_cache(maxsize=2)
-def _drive_program(env_cfg, num_worlds: int, steps: int):
+def _drive_program(env_cfg, num_worlds: int, steps: int, explore: ExploreConfig):
     """The batched env and its compiled chunk, cached so that a rerun in the same process (resume)
     reuses the compilation."""
 
     benv = BatchedEnv(RoughTerrainEnv(env_cfg, num_worlds=num_worlds))
-    return benv, make_drive_chunk(benv, steps, render=True)
+    policy = lambda p, s: explore_action(benv.env, explore, p, s)
+    return benv, make_drive_chunk(benv, steps, policy=policy, render=True)
 
 
 # ----------------------------------------------------------------------------------------------- resume
@@ -211,14 +212,16 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 
 
 def collect(out, episodes: int, seconds: float, route: str = "all", robot: str = "husky", num_worlds: int = 8,
-            seed: int = 0, chunk_seconds: float = 2.0, log=None) -> dict:
+            seed: int = 0, chunk_seconds: float = 2.0, log=None, explore: ExploreConfig | None = None) -> dict:
     """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
-    a random route of the map: "all"); returns the summary dict."""
+    a random route of the map: "all") and driven by the exploratory policy ``explore`` (default settings
+    when None); returns the summary dict."""
 
     if robot not in ROBOTS:  # the robots whose episodes mcap_io writes and reads
         raise CollectError(f"unknown robot {robot!r}; recordable: {', '.join(ROBOTS)}")
     if log is None:
         log = _progress_printer()
+    explore = ExploreConfig() if explore is None else explore
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -231,7 +234,7 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
     base_meta = {
         "robot": robot, "world": env_cfg.world, "start": route, "episode_seconds": f"{seconds:g}",
         "seed": str(seed), "round": str(rnd), "worlds": str(num_worlds), "policy": "explore",
-        "policy_config": json.dumps(dataclasses.asdict(ExploreConfig())),
+        "policy_config": json.dumps(dataclasses.asdict(explore)),
         "env_config": json.dumps(dataclasses.asdict(env_cfg)), "versions": json.dumps(versions()),
     }
     new_metas: dict[int, dict] = {}
@@ -242,7 +245,7 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
 
         dt = env_cfg.control_dt
         per_chunk = max(1, int(round(chunk_seconds / dt)))
-        benv, chunk = _drive_program(env_cfg, num_worlds, per_chunk)
+        benv, chunk = _drive_program(env_cfg, num_worlds, per_chunk, explore)
         env = benv.env
         k_env, k_pol = jax.random.split(jax.random.fold_in(jax.random.key(seed), rnd))
         state = benv.reset_keys(k_env)

@@ -5,9 +5,11 @@ moderate speed; "risky" segments head straight for the next goal at full speed, 
 hazards lie (rock fields, the side slope, the ditch); "wander" segments steer off at random; "plan"
 segments drive open loop with the rates the planner samples (forward speed -0.2 .. 1 m/s, yaw rate
 -1 .. 1 rad/s), so that a world model sees what the candidates it must rank do, reversing and turning on
-the spot included. Within a segment speed and heading (or yaw rate) drift smoothly (Ornstein-Uhlenbeck),
-so commands are smooth but varied. The failure rate this gives is measured by ``feelwm sim`` (see
-benchmarks/README.md).
+the spot included. With ``line_offset`` > 0, follow and wander segments track the reference line shifted
+sideways by a per-segment offset, so the data also holds the off-line states (and their views along the
+route) that a world model's own closed loop drives into. Within a segment speed and heading (or yaw rate)
+drift smoothly (Ornstein-Uhlenbeck), so commands are smooth but varied. The failure rate this gives is
+measured by ``feelwm sim`` (see benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -36,24 +38,28 @@ class ExploreConfig:
     noise_tau: float = 1.5  # s, correlation time of the speed and heading drift
     plan_speed_range: tuple[float, float] = (-0.2, 1.0)  # m/s: the planner's rate limits (plan.PlannerConfig)
     plan_yaw_rate: float = 1.0  # rad/s: ... and its yaw-rate limit
+    line_offset: float = 0.0  # m: follow / wander track the line shifted sideways by U(-this, this) per segment
 
     def __post_init__(self):
         if len(self.mode_probs) != len(MODES) or min(self.mode_probs) < 0 or abs(sum(self.mode_probs) - 1) > 1e-6:
             raise ValueError(f"mode_probs must give {len(MODES)} probabilities ({', '.join(MODES)}) summing to 1, "
                              f"got {self.mode_probs}")
+        if self.line_offset < 0:
+            raise ValueError(f"line_offset must be >= 0 m, got {self.line_offset}")
 
 
 def init_policy(key) -> dict:
     """Per-world policy state (vmap over keys)."""
     return {"key": key, "mode": jnp.zeros((), jnp.int32), "timer": jnp.zeros(()), "speed": jnp.full((), 0.5),
             "heading": jnp.zeros(()), "speed_target": jnp.full((), 0.5), "yaw_rate": jnp.zeros(()),
-            "yaw_rate_target": jnp.zeros(())}
+            "yaw_rate_target": jnp.zeros(()), "offset": jnp.zeros(())}
 
 
 def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state: State):
     """One world's next action (dx, dy, dpsi, dt) and policy state."""
     dt = env.cfg.control_dt
     key, k_mode, k_len, k_speed, k_h, k_s, k_pv, k_pw, k_w = jax.random.split(pstate["key"], 9)
+    k_off = jax.random.fold_in(k_mode, 1)  # not a 10-way split: line_offset = 0 keeps the earlier random stream
     new_segment = (pstate["timer"] <= 0.0) | (state.info["time"] <= 0.0)  # timer ran out, or a new episode
     mode = jnp.where(new_segment, jax.random.choice(k_mode, len(MODES), p=jnp.asarray(cfg.mode_probs)),
                      pstate["mode"])
@@ -83,7 +89,11 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     goals, ngoals = env.goal_points[route], env.goal_counts[route]
     s_ref, _, _ = geo.project_on_polyline(ref, xy, nref, jnp)
     s_goal, _, _ = geo.project_on_polyline(goals, xy, ngoals, jnp)
-    p_ref, _ = geo.point_at_arclength(ref, s_ref + cfg.lookahead, nref, jnp)
+    offset = jnp.where(new_segment, jax.random.uniform(k_off, (), minval=-1.0, maxval=1.0) * cfg.line_offset,
+                       pstate["offset"])
+    p_ref, ref_heading = geo.point_at_arclength(ref, s_ref + cfg.lookahead, nref, jnp)
+    # The followed point moves sideways (left of the line's direction for offset > 0).
+    p_ref = p_ref + offset * jnp.stack([-jnp.sin(ref_heading), jnp.cos(ref_heading)])
     p_goal, _ = geo.point_at_arclength(goals, s_goal + cfg.lookahead, ngoals, jnp)
     target_xy = jnp.where(mode == 1, p_goal, p_ref)
     # Rotate the line of sight to the target by the heading offset.
@@ -94,7 +104,7 @@ def explore_action(env: RoughTerrainEnv, cfg: ExploreConfig, pstate: dict, state
     v, omega = jnp.where(plan, speed, v), jnp.where(plan, yaw_rate, omega)  # plan: open loop
     action = ctl.twist_to_pose_change(v, omega, jnp.asarray(dt))
     new = {"key": key, "mode": mode, "timer": timer, "speed": speed, "heading": heading,
-           "speed_target": speed_target, "yaw_rate": yaw_rate, "yaw_rate_target": yaw_rate_target}
+           "speed_target": speed_target, "yaw_rate": yaw_rate, "yaw_rate_target": yaw_rate_target, "offset": offset}
     return action, new
 
 
