@@ -20,46 +20,46 @@ from pathlib import Path
 
 import numpy as np
 
+from feelwm_jax.eval.candidate_fidelity import mean_finite
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from failure_sites import in_box
 
 
-def _mean(values) -> float | None:
-    v = [x for x in values if x is not None and np.isfinite(x)]
-    return round(float(np.mean(v)), 4) if v else None
-
-
-def _group(summary: dict, idx: list[int]) -> dict:
-    """Mean per-state Spearman and heading bias of one ranking summary over the states ``idx``."""
-    rho = summary.get("spearman_per_state") or []
-    bias = summary.get("heading_bias_per_state") or []
-    return {"spearman": _mean([rho[i] for i in idx if i < len(rho)]),
-            "heading_bias_rad": _mean([bias[i] for i in idx if i < len(bias)])}
+def _per_state(summary: dict, key: str, n: int) -> np.ndarray:
+    """A per-state list of fidelity.json as floats, None (a state with no spread) as NaN."""
+    values = summary.get(key)
+    if values is None or len(values) != n:
+        raise ValueError(f"{key} holds {None if values is None else len(values)} values for {n} state poses")
+    return np.array([np.nan if v is None else v for v in values], np.float64)
 
 
 def split_states(route: dict, site, before_x: float | None = None) -> dict:
-    """One route's entry of fidelity.json -> {"groups": {name: state indices}, "models": {model: {group:
-    {states, spearman, heading_bias_rad, score: {...}}}}}. Groups: "all", "site" (inside the box x0 x1 y0 y1),
-    "before" (x < before_x, outside the box) and "rest"."""
-    poses = route.get("state_poses")
-    if not poses:
+    """One route's entry of fidelity.json -> {"groups": {name: state indices}, "goal_index": {...}, "models":
+    {model: {group: {states, spearman, heading_bias_rad, score: {...}}}}}. Groups: "all", "site" (inside the
+    box x0 x1 y0 y1, edges included), "before" (x < before_x, outside the box) and "rest". Means skip the
+    states without a ranking (NaN), as fidelity.json's own "spearman" does, so "all" reproduces it."""
+    poses = np.asarray(route.get("state_poses") or [], np.float64)
+    if not len(poses):
         raise ValueError("this fidelity.json has no state_poses (written before they were recorded); rerun "
                          "feelwm eval fidelity")
-    n = len(poses)
-    site_idx = [i for i, p in enumerate(poses) if in_box(p[0], p[1], site)]
-    before_idx = [] if before_x is None else [i for i, p in enumerate(poses) if p[0] < before_x and i not in site_idx]
-    rest = [i for i in range(n) if i not in site_idx and i not in before_idx]
-    groups = {"all": list(range(n)), "site": site_idx, "before": before_idx, "rest": rest}
+    at_site = np.array([in_box(px, py, site) for px, py in poses[:, :2]])
+    before = ~at_site & (poses[:, 0] < before_x) if before_x is not None else np.zeros_like(at_site)
+    masks = {"all": np.ones_like(at_site), "site": at_site, "before": before, "rest": ~at_site & ~before}
+
+    def group(summary: dict) -> dict:
+        rho = _per_state(summary, "spearman_per_state", len(poses))
+        bias = _per_state(summary, "heading_bias_per_state", len(poses))
+        return {g: {"spearman": mean_finite(rho[m]), "heading_bias_rad": mean_finite(bias[m])}
+                for g, m in masks.items()}
+
     models = {}
-    for name, m in route["models"].items():
-        per = {}
-        for g, idx in groups.items():
-            row = {"states": len(idx), **_group(m, idx)}
-            if "score" in m:
-                row["score"] = _group(m["score"], idx)
-            per[g] = row
-        models[name] = per
-    return {"groups": groups, "goal_index": {g: sorted({int(poses[i][3]) for i in idx}) for g, idx in groups.items()},
+    for name, summ in route["models"].items():
+        goal, score = group(summ), group(summ["score"]) if "score" in summ else None
+        models[name] = {g: {"states": int(m.sum()), **goal[g], **({"score": score[g]} if score else {})}
+                        for g, m in masks.items()}
+    return {"groups": {g: np.flatnonzero(m).tolist() for g, m in masks.items()},
+            "goal_index": {g: sorted({int(v) for v in poses[m, 3]}) for g, m in masks.items()},
             "models": models}
 
 

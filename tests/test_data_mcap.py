@@ -4,6 +4,7 @@ No simulator: a synthetic EpisodeRecord in numpy with known values. Malformed fi
 bad record with ``validate=False`` or by copying a good file record by record with the plain mcap writer.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -217,6 +218,12 @@ def test_stale_temp_files_do_not_count(tmp_path):
     assert list(existing_episodes(tmp_path)) == [0]
     with pytest.raises(CollectError, match="episode_00000.mcap was collected with"):  # foreign settings
         scan_folder(tmp_path, "husky", "park", 3.0)
+    rec = synthetic_record()
+    write_episode(tmp_path / "episode_00000.mcap",
+                  dataclasses.replace(rec, meta={**rec.meta, "start": "park", "episode_seconds": "3"}))
+    assert list(scan_folder(tmp_path, "husky", "park", 3.0)[0]) == [0]  # no policy_config: line offset 0
+    with pytest.raises(CollectError, match="'line_offset': '2.5'"):  # a resume must not mix the two
+        scan_folder(tmp_path, "husky", "park", 3.0, line_offset=2.5)
 
 
 # ------------------------------------------------------------------------------------------ bad input

@@ -144,12 +144,14 @@ def cmd_collect(args) -> int:
                     ("--chunk-seconds", args.chunk_seconds)):
         if v <= 0:
             raise UserError(f"{name} must be positive, got {v}")
-    if args.line_offset < 0:
-        raise UserError(f"--line-offset must be >= 0 m, got {args.line_offset}")
+    try:
+        explore = ExploreConfig(line_offset=args.line_offset)
+    except ValueError as e:  # the config's own check, named by its flag
+        raise UserError(f"--line-offset: {e}") from e
     try:
         s = collect_mod.collect(args.out, args.episodes, args.seconds, route=args.route, robot=args.robot,
                                 num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds,
-                                explore=ExploreConfig(line_offset=args.line_offset))
+                                explore=explore)
     except (collect_mod.CollectError, SpecError) as e:
         raise UserError(str(e)) from e
     run = s["this_run"]

@@ -159,9 +159,16 @@ def _drive_program(env_cfg, num_worlds: int, steps: int, explore: ExploreConfig)
 # ----------------------------------------------------------------------------------------------- resume
 
 
-def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[dict[int, dict], int]:
+def _line_offset(meta: dict) -> str:
+    """The exploratory policy's line offset an episode was collected with (0 for files written before it)."""
+    return f"{float(json.loads(meta.get('policy_config') or '{}').get('line_offset', 0.0)):g}"
+
+
+def scan_folder(out, robot: str, start: str, episode_seconds: float,
+                line_offset: float = 0.0) -> tuple[dict[int, dict], int]:
     """Metadata of the complete episodes in ``out`` and the number of stale temporary files removed.
-    Raises CollectError for an unreadable file or one collected with other settings."""
+    Raises CollectError for an unreadable file or one collected with other settings (a resume with another
+    ``line_offset`` would mix two data distributions in one folder)."""
     out = Path(out)
     stale = list(out.glob(f"{mcap_io.TMP_PREFIX}episode_*{mcap_io.TMP_SUFFIX}"))
     for p in stale:
@@ -172,8 +179,9 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float) -> tuple[di
             m = mcap_io.read_metadata(p)
         except EpisodeError as e:
             raise CollectError(f"cannot resume into {out}: {e}; move the file away to continue") from e
-        want = {"robot": robot, "start": start, "episode_seconds": f"{episode_seconds:g}"}
-        got = {k: m.get(k) for k in want}
+        want = {"robot": robot, "start": start, "episode_seconds": f"{episode_seconds:g}",
+                "line_offset": f"{line_offset:g}"}
+        got = {**{k: m.get(k) for k in want}, "line_offset": _line_offset(m)}
         if got != want:
             raise CollectError(f"cannot resume into {out}: {p.name} was collected with {got}, this run asks for "
                                f"{want}; choose another --out")
@@ -225,7 +233,7 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    metas, stale = scan_folder(out, robot, route, seconds)
+    metas, stale = scan_folder(out, robot, route, seconds, explore.line_offset)
     existing = len(metas)
     rounds = [int(m.get("round", 0)) for m in metas.values()]
     rnd = max(rounds) + 1 if rounds else 0

@@ -227,7 +227,7 @@ def _mean(x) -> float | None:
     return float(np.mean(x)) if np.size(x) else None
 
 
-def _mean_finite(x) -> float | None:
+def mean_finite(x) -> float | None:
     x = np.asarray(x, np.float64)
     x = x[np.isfinite(x)]
     return float(x.mean()) if x.size else None
@@ -243,7 +243,7 @@ def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: 
     top_p, top_t = np.argsort(-pred_sim, axis=1)[:, :m], np.argsort(-true_sim, axis=1)[:, :m]
     overlap = [len(set(p) & set(t)) / m for p, t in zip(top_p, top_t, strict=True)]
     finite = rho[np.isfinite(rho)]
-    out = {"spearman": _mean_finite(rho),
+    out = {"spearman": mean_finite(rho),
            "spearman_median": float(np.median(finite)) if finite.size else None,
            "spearman_per_state": [None if not np.isfinite(r) else round(float(r), 4) for r in rho],
            "elite_overlap": float(np.mean(overlap)), "elite_overlap_chance": m / pred_sim.shape[1]}
@@ -275,7 +275,7 @@ def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates
         out["score"] = {**ranking_summary(score(sim, risk), true_sim, elite_fraction, turn),
                         "lambda_fail": lambda_fail, "risk_std_floor": risk_std_floor,
                         "risk_mean": float(np.mean(risk)), "risk_spread": float(np.mean(np.std(risk, axis=1))),
-                        "risk_turn_spearman": None if turn is None else _mean_finite(
+                        "risk_turn_spearman": None if turn is None else mean_finite(
                             [spearman(r, t) for r, t in zip(risk, turn, strict=True)]),
                         "arcs_risk": [round(float(x), 5) for x in np.mean(arc_risk, axis=0)],
                         "arcs": arc_summary(score(arc_sim, arc_risk), arc_true, yaw_rates)}
