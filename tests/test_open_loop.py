@@ -130,5 +130,10 @@ def test_cli_plans_every_model_on_the_same_queries(dataset, tmp_path, capsys):
     assert feelwm(args) == 0  # a second run reuses the query file
     assert json.loads((out / "queries.json").read_text()) == first
     assert "reusing the 7 queries" in capsys.readouterr().out
+    # the file fixes the protocol: asking it for another horizon, schedule or count is refused, not ignored
+    for extra in (["--horizon-s", "3.4"], ["--step-durations", "0.1", "0.1", "0.1", "0.1", "0.5", "0.5", "0.9", "0.9"]):
+        assert feelwm(args + extra) == 2
+        assert "holds queries with" in capsys.readouterr().err
+    assert feelwm([a if a != "7" else "8" for a in args]) == 2
     assert feelwm(["eval", "open-loop", "--ckpt", str(run), "--dataset", str(tmp_path / "nowhere"),
                    "--out", str(tmp_path / "x")]) == 2

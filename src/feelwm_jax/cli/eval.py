@@ -25,7 +25,7 @@ from feelwm_jax.eval.closed_loop import LoopConfig, Method
 from feelwm_jax.eval.fidelity_report import evaluate_fidelity
 from feelwm_jax.eval.goals import GOAL_SPACING_M
 from feelwm_jax.eval.models import load_model
-from feelwm_jax.eval.open_loop import evaluate_open_loop, load_queries, make_queries
+from feelwm_jax.eval.open_loop import check_query_request, evaluate_open_loop, load_queries, make_queries
 from feelwm_jax.eval.physical import evaluate_physical
 from feelwm_jax.eval.pipeline import CONTROLLER_BY_KIND, evaluate_routes, planner_for, shared_encoder
 from feelwm_jax.parallel import DEVICES_HELP, DISTRIBUTED_HELP
@@ -163,10 +163,12 @@ def cmd_eval_open_loop(args) -> int:
         qfile = Path(args.queries_file) if args.queries_file else Path(args.out) / "queries.json"
         if qfile.exists():
             queries = load_queries(qfile, dataset)
+            check_query_request(queries, qfile, args.queries, args.horizon_s, args.step_durations)
             print(f"[open-loop] reusing the {len(queries['present_frames'])} queries of {qfile}", flush=True)
         else:
             context = next(iter(models.values())).model_cfg.context_frames if models else 4
-            queries = make_queries(dataset, args.queries, args.horizon_s, 8, context, args.seed,
+            horizon = args.horizon_s or (sum(args.step_durations) if args.step_durations else 3.2)
+            queries = make_queries(dataset, args.queries or 100, horizon, 8, context, args.seed,
                                    tuple(args.step_durations) if args.step_durations else None)
             qfile.parent.mkdir(parents=True, exist_ok=True)
             qfile.write_text(json.dumps(queries, indent=1))
@@ -357,10 +359,12 @@ def _register_eval(add) -> None:
     o.add_argument("--dataset", default=None, help="the dataset (default: the one recorded in the first checkpoint)")
     o.add_argument("--out", required=True, help="folder: open_loop.json, open_loop.md, open_loop_examples.png, and "
                    "queries.json unless --queries-file is given")
-    o.add_argument("--queries", type=int, default=100, help="how many queries to draw (paper: 100)")
+    o.add_argument("--queries", type=int, default=None, help="how many queries to draw (default and paper: 100; "
+                   "a reused query file must hold this many)")
     o.add_argument("--queries-file", default=None, help="reuse (or write) the queries here, so that models "
                    "evaluated apart get identical queries")
-    o.add_argument("--horizon-s", type=float, default=3.2, help="s from the present to the goal image (paper: 3.2)")
+    o.add_argument("--horizon-s", type=float, default=None, help="s from the present to the goal image (default "
+                   "and paper: 3.2; a reused query file must have this horizon, and these step durations)")
     o.add_argument("--step-durations", type=float, nargs="+", default=None, help="the plan's 8 step durations, "
                    "summing to --horizon-s (default: 8 equal steps)")
     o.add_argument("--candidates", type=int, default=64)

@@ -97,6 +97,24 @@ def load_queries(path, dataset) -> dict:
     return q
 
 
+def check_query_request(q: dict, path, count: int | None = None, horizon_s: float | None = None,
+                        step_durations_s=None) -> None:
+    """Refuse a reused query file whose count, horizon or step durations disagree with the ones asked for
+    (None: not asked): the file fixes all three, and silently planning its protocol instead of the asked one
+    reports a table under the wrong horizon."""
+
+    asked = {"count": count, "horizon_s": horizon_s,
+             "step_durations_s": None if step_durations_s is None else [float(d) for d in step_durations_s]}
+    held = {"count": len(q["present_frames"]), "horizon_s": float(q["horizon_s"]),
+            "step_durations_s": [float(d) for d in q["step_durations_s"]]}
+    for key, want in asked.items():
+        have = held[key]
+        same = want is None or (np.allclose(want, have, atol=1e-6) if key != "count" else want == have)
+        if not same:
+            raise ValueError(f"{path} holds queries with {key} {have}, {want} asked: give another --queries-file "
+                             "(or --out) to draw new ones, or leave the option out to reuse these")
+
+
 @dataclasses.dataclass
 class QueryInputs:
     """Everything a method sees or is judged by, per query (host arrays, leading axis Q)."""
