@@ -167,8 +167,7 @@ def cmd_eval_open_loop(args) -> int:
             print(f"[open-loop] reusing the {len(queries['present_frames'])} queries of {qfile}", flush=True)
         else:
             context = next(iter(models.values())).model_cfg.context_frames if models else 4
-            horizon = args.horizon_s or (sum(args.step_durations) if args.step_durations else 3.2)
-            queries = make_queries(dataset, args.queries or 100, horizon, 8, context, args.seed,
+            queries = make_queries(dataset, args.queries, args.horizon_s, 8, context, args.seed,
                                    tuple(args.step_durations) if args.step_durations else None)
             qfile.parent.mkdir(parents=True, exist_ok=True)
             qfile.write_text(json.dumps(queries, indent=1))

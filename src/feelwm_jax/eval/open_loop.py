@@ -52,11 +52,15 @@ def _frames(seconds: float, what: str) -> int:
     return int(round(f))
 
 
-def make_queries(dataset, count: int = 100, horizon_s: float = 3.2, steps: int = 8, context_frames: int = 4,
-                 seed: int = 0, step_durations_s: tuple[float, ...] | None = None) -> dict:
-    """``count`` seeded queries from ``dataset``'s validation split (distinct present frames, drawn uniformly
-    over every frame that has a full context with complete proprio windows and its goal inside the episode)."""
+def make_queries(dataset, count: int | None = None, horizon_s: float | None = None, steps: int = 8,
+                 context_frames: int = 4, seed: int = 0, step_durations_s: tuple[float, ...] | None = None) -> dict:
+    """``count`` (default 100, the paper's) seeded queries from ``dataset``'s validation split (distinct present
+    frames, drawn uniformly over every frame that has a full context with complete proprio windows and its goal
+    inside the episode). The horizon defaults to the step durations' sum, or the paper's 3.2 s."""
 
+    count = 100 if count is None else count
+    if horizon_s is None:
+        horizon_s = sum(step_durations_s) if step_durations_s else 3.2
     durations = tuple(step_durations_s) if step_durations_s else (horizon_s / steps,) * steps
     if len(durations) != steps or abs(sum(durations) - horizon_s) > 1e-6:
         raise ValueError(f"the step durations {durations} must be {steps} steps summing to {horizon_s:g} s")
@@ -109,8 +113,7 @@ def check_query_request(q: dict, path, count: int | None = None, horizon_s: floa
             "step_durations_s": [float(d) for d in q["step_durations_s"]]}
     for key, want in asked.items():
         have = held[key]
-        same = want is None or (np.allclose(want, have, atol=1e-6) if key != "count" else want == have)
-        if not same:
+        if want is not None and (np.shape(want) != np.shape(have) or not np.allclose(want, have, atol=1e-6)):
             raise ValueError(f"{path} holds queries with {key} {have}, {want} asked: give another --queries-file "
                              "(or --out) to draw new ones, or leave the option out to reuse these")
 
