@@ -158,3 +158,28 @@ def test_rocks_lie_beside_the_routes_and_leave_the_other_elements_where_they_wer
     lines = [np.asarray(line) for line in R.all_route_lines("offroad")]
     dist = [min(R.project_on_polyline(line, np.asarray(g.pos[:2]))[2] for line in lines) for g in stones]
     assert 1.5 - 1.0 < min(dist) and max(dist) < 4.0 + 1.0  # a boulder's smaller blobs scatter ~0.5 r around it
+
+
+def test_the_trail_goes_on_past_each_route_end(spec):
+    """``ground.trail_beyond``: the worn trail continues that far past every reference line's end along its
+    last segment, so the last goal image shows the trail ahead as every goal image before it does (without
+    it, off-trail poses beside the goal resembled the goal image more than the trail behind it: README)."""
+    np.testing.assert_allclose(S.extend_line([[0, 0], [3, 4]], 5.0), [[0, 0], [3, 4], [6, 8]])
+    np.testing.assert_allclose(S.extend_line([[0, 0], [3, 4]], 0.0), [[0, 0], [3, 4]])
+    assert spec["scenery"]["ground"]["trail_beyond"] > 0
+    short = copy.deepcopy(spec)
+    short["scenery"]["ground"]["trail_beyond"] = 0.0
+    a, b = T.generate(spec, 0), T.generate(short, 0)
+    res = float(spec["texture_resolution"])
+    changed = np.abs(a.texture.astype(int) - b.texture.astype(int)).sum(-1) > 0
+    yy, xx = np.mgrid[0:changed.shape[0], 0:changed.shape[1]] * res
+    texels = np.stack([xx.ravel(), yy.ravel()], -1)
+    near_any = np.zeros(changed.size, bool)
+    for route in R.routes_in_world("offroad"):
+        ext = S.extend_line(route.reference, spec["scenery"]["ground"]["trail_beyond"])[-2:]
+        d = np.asarray([R.project_on_polyline(ext, p)[2] for p in texels[::7]])  # every 7th texel: fast enough
+        near = np.zeros(changed.size, bool)
+        near[::7] = d < 0.2
+        assert changed.ravel()[near].mean() > 0.9, route.name  # the extension's centre strip is repainted
+        near_any[::7] |= d < 0.5 * spec["scenery"]["ground"]["trail_width"] + 0.7  # + blur and edge noise
+    assert not changed.ravel()[::7][~near_any[::7]].any()  # nothing else moved

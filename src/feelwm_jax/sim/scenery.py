@@ -264,10 +264,24 @@ def _blob_noise(rng, shape, wavelength_px):
     return n / (n.std() + 1e-9)
 
 
+def extend_line(line, metres: float) -> np.ndarray:
+    """The polyline [P, 2] continued ``metres`` straight on past its last point (its last segment's direction).
+
+    A trail painted only up to a route's goal ends under the goal image: that view shows untrodden grass
+    where every view before it shows the trail, so off-trail poses beside the goal resemble it more than
+    the trail behind it does (README, "The last goal image")."""
+    line = np.asarray(line, np.float64)
+    if metres <= 0 or len(line) < 2:
+        return line
+    d = line[-1] - line[-2]
+    return np.vstack([line, line[-1] + metres * d / max(float(np.hypot(*d)), 1e-9)])
+
+
 def ground_base(spec: dict | None, shape, tex_res: float, lines: list[np.ndarray], rng,
                 grass=(0.30, 0.46, 0.18)) -> np.ndarray:
     """Base ground colour [ty, tx, 3] in [0, 1] before hazards are painted: grass, with (when ``spec`` is
-    given) lush/dry shade patches, dirt patches and worn trails along ``lines`` (the reference lines)."""
+    given) lush/dry shade patches, dirt patches and worn trails along ``lines`` (the reference lines,
+    continued ``trail_beyond`` metres past their ends when the spec gives it)."""
     ty, tx = shape
     col = np.broadcast_to(np.asarray(grass, np.float32), (ty, tx, 3)).copy()
     if not spec:
@@ -287,6 +301,7 @@ def ground_base(spec: dict | None, shape, tex_res: float, lines: list[np.ndarray
     col = col * (1 - d) + dirt * d
     if lines and spec.get("trail_width", 0) > 0:
         trail = np.zeros((ty, tx), np.float32)
+        lines = [extend_line(line, spec.get("trail_beyond", 0.0)) for line in lines]
         pts = [np.round(np.asarray(line) * px).astype(np.int32) for line in lines]
         half = max(int(round(0.5 * spec["trail_width"] * px)), 1)
         for p in pts:
