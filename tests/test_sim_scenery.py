@@ -171,15 +171,14 @@ def test_the_trail_goes_on_past_each_route_end(spec):
     short["scenery"]["ground"]["trail_beyond"] = 0.0
     a, b = T.generate(spec, 0), T.generate(short, 0)
     res = float(spec["texture_resolution"])
-    changed = np.abs(a.texture.astype(int) - b.texture.astype(int)).sum(-1) > 0
-    yy, xx = np.mgrid[0:changed.shape[0], 0:changed.shape[1]] * res
+    changed = (np.abs(a.texture.astype(int) - b.texture.astype(int)).sum(-1) > 0).ravel()
+    yy, xx = np.mgrid[0:a.texture.shape[0], 0:a.texture.shape[1]] * res
     texels = np.stack([xx.ravel(), yy.ravel()], -1)
-    near_any = np.zeros(changed.size, bool)
-    for route in R.routes_in_world("offroad"):
-        ext = S.extend_line(route.reference, spec["scenery"]["ground"]["trail_beyond"])[-2:]
-        d = np.asarray([R.project_on_polyline(ext, p)[2] for p in texels[::7]])  # every 7th texel: fast enough
-        near = np.zeros(changed.size, bool)
-        near[::7] = d < 0.2
-        assert changed.ravel()[near].mean() > 0.9, route.name  # the extension's centre strip is repainted
-        near_any[::7] |= d < 0.5 * spec["scenery"]["ground"]["trail_width"] + 0.7  # + blur and edge noise
-    assert not changed.ravel()[::7][~near_any[::7]].any()  # nothing else moved
+    routes = R.routes_in_world("offroad")
+    exts = [S.extend_line(r.reference, spec["scenery"]["ground"]["trail_beyond"])[-2:] for r in routes]
+    for route, ext in zip(routes, exts, strict=True):
+        u = (ext[1] - ext[0]) / np.linalg.norm(ext[1] - ext[0])
+        centre = ~S._far_from(texels, [np.stack([ext[0] + 0.6 * u, ext[1]])], 0.2)  # past the old line's end cap
+        assert changed[centre].mean() > 0.9, route.name  # the extension's centre strip is repainted
+    reach = 0.5 * spec["scenery"]["ground"]["trail_width"] + 0.7  # half the trail + blur and edge noise
+    assert not changed[S._far_from(texels, exts, reach)].any()  # nothing else moved
