@@ -69,8 +69,18 @@ def test_ranking_summary_on_toy_rollouts():
     left = cf.ranking_summary(turn, straight, turn=turn)
     assert left["heading_bias_rad"] > 0.3 and len(left["heading_bias_per_state"]) == 6
     assert cf.ranking_summary(-turn, straight, turn=turn)["heading_bias_rad"] < -0.3
-    risk = cf.risk_summary(np.linspace(0, 1, 12).reshape(2, 6), np.arange(12).reshape(2, 6) >= 9)
+    steps = np.stack([np.linspace(0, 1, 12).reshape(2, 6), np.zeros((2, 6))], -1)  # [S, K, H]: step 2 is blind
+    risk = cf.risk_summary(steps, np.arange(12).reshape(2, 6) >= 9)
     assert risk["risk_auc"] == 1.0 and risk["risk_counts"] == {"failing": 3, "safe": 9}
+    assert risk["risk_auc_per_step"] == [1.0, 0.5] and risk["risk_states_mixed"] == 1
+    assert risk["risk_auc_within_state"] == 1.0
+    # Within a state: a model that ranks each pool's candidates backwards, but whose pools with failures sit
+    # higher overall, looks good pooled and is caught within each state.
+    level = np.array([[0.0], [0.0], [0.0], [1.0]])
+    failing = np.array([[False] * 6] * 3 + [[True, True, False, False, False, False]])
+    backwards = level + np.array([[0.0] * 6] * 3 + [[0.0, 0.0, 0.1, 0.2, 0.3, 0.4]])
+    mixed = cf.risk_summary(backwards[..., None], failing)
+    assert mixed["risk_auc"] > 0.7 and mixed["risk_auc_within_state"] == 0.0
     assert cf.risk_summary(None, np.zeros((2, 6), bool))["risk_auc"] is None
 
 

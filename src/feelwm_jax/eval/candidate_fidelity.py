@@ -211,10 +211,15 @@ def _predictor(loop: ClosedLoop, mcfg, pcfg):
         out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
         goal = loop.current_goal_tokens(ls.goal_index)
         sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
-        risk = None if out.risk is None else jnp.mean(out.risk, -1)
-        return sim, risk
+        return sim, out.risk  # risk per horizon step [n, K, H] (the score's r_fail is its mean)
 
     return jax.jit(predict)
+
+
+def _mean_risk(pred: tuple) -> tuple:
+    """(similarity, per-step risk [n, K, H] | None) -> (similarity, the score's r_fail [n, K] | None)."""
+    sim, risk = pred
+    return sim, None if risk is None else risk.mean(-1)
 
 
 def planner_score(sim: np.ndarray, risk: np.ndarray, lambda_fail: float, risk_std_floor: float = 0.0) -> np.ndarray:
@@ -255,12 +260,26 @@ def ranking_summary(pred_sim: np.ndarray, true_sim: np.ndarray, elite_fraction: 
     return out
 
 
-def risk_summary(pred_risk: np.ndarray | None, failed: np.ndarray) -> dict:
+def _finite(x: float) -> float | None:
+    return None if not np.isfinite(x) else float(x)
+
+
+def risk_summary(step_risk: np.ndarray | None, failed: np.ndarray) -> dict:
+    """AUCs of predicted risk for failing vs safe candidates. step_risk [S, K, H] (per horizon step), failed [S, K].
+
+    ``risk_auc``: the score's r_fail (the mean over the rollout), pooled over states. ``risk_auc_within_state``:
+    the mean AUC over the states that hold both classes, with the pool's mean risk level removed: what ranks the
+    candidates inside one CEM pool. ``risk_auc_per_step``: pooled, each horizon step's risk alone."""
     counts = {"failing": int(failed.sum()), "safe": int((~failed).sum())}
-    if pred_risk is None:
+    if step_risk is None:
         return {"risk_auc": None, "risk_counts": counts}
-    auc = roc_auc(failed.ravel(), pred_risk.ravel())
-    return {"risk_auc": None if not np.isfinite(auc) else auc, "risk_counts": counts}
+    mean = step_risk.mean(-1)
+    mixed = [s for s in range(len(failed)) if 0 < failed[s].sum() < failed[s].size]
+    within = [roc_auc(failed[s], mean[s]) for s in mixed]
+    return {"risk_auc": _finite(roc_auc(failed.ravel(), mean.ravel())), "risk_counts": counts,
+            "risk_auc_within_state": mean_finite(within) if within else None, "risk_states_mixed": len(mixed),
+            "risk_auc_per_step": [_finite(roc_auc(failed.ravel(), step_risk[..., h].ravel()))
+                                  for h in range(step_risk.shape[-1])]}
 
 
 def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates, elite_fraction,
@@ -330,7 +349,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
                 a_pred[name] = tuple(map(keep, jax.device_get(predictors[name](params, ls, arcs))))
             a_true = keep(jax.device_get(r.true_similarity(ls, arcs)))
             if snap < 0:  # the episode's first state: reported apart, not pooled with the driving states
-                start = {name: _summaries(*preds[name], keep(sim), keep(turn), *a_pred[name], a_true, yaw_rates,
+                start = {name: _summaries(*_mean_risk(preds[name]), keep(sim), keep(turn), *_mean_risk(a_pred[name]),
+                                          a_true, yaw_rates,
                                           pcfg.elite_fraction, cfg.lambda_fail, pcfg.risk_std_floor)
                          for name in models}
                 log(f"[fidelity {r.route.name}] start state: {int(live.sum())} worlds "
@@ -354,12 +374,13 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         per_model = {}
         for name, (sims, risks) in pred.items():
             ps = np.concatenate(sims)
-            rk = None if risks[0] is None else np.concatenate(risks)
+            rk_steps = None if risks[0] is None else np.concatenate(risks)
+            rk = None if rk_steps is None else rk_steps.mean(-1)
             a_s = np.concatenate([a[0] for a in arc_pred[name]])
-            a_r = None if rk is None else np.concatenate([a[1] for a in arc_pred[name]])
+            a_r = None if rk is None else np.concatenate([a[1] for a in arc_pred[name]]).mean(-1)
             per_model[name] = {**_summaries(ps, rk, ts, tn, a_s, a_r, np.concatenate(arc_true), yaw_rates,
                                             pcfg.elite_fraction, cfg.lambda_fail, pcfg.risk_std_floor),
-                               **risk_summary(rk, fl)}
+                               **risk_summary(rk_steps, fl)}
             if name in start:
                 per_model[name]["start"] = start[name]
         out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates, "driver": driver.name,
