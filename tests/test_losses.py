@@ -113,6 +113,25 @@ def test_targets_beyond_h_p_do_not_change_the_loss(dt):
     assert float(losses.total_loss(out, far, cfg.model, cfg.train, 3.0)[1]["vis"]) != float(terms["vis"])
 
 
+def test_risk_horizon_extends_only_the_failure_loss():
+    """TrainConfig.risk_horizon_s: labels beyond H_p then count (the planner averages risk over 3.4 s),
+    the proprio targets there still do not."""
+    cfg = config.tiny()
+    batch, out = _batch_and_outputs(cfg.model, 0.5)  # H_p = 1 s: steps 1-2 of 8
+    far_labels = batch._replace(labels=batch.labels.at[:, 2:].set(1.0 - batch.labels[:, 2:]))
+    far_targets = batch._replace(targets=batch.targets.at[:, 2:].add(100.0))
+    longer = dataclasses.replace(cfg.train, risk_horizon_s=3.0)  # steps 1-6
+    fail = lambda b, t: float(losses.total_loss(out, b, cfg.model, t, 3.0)[1]["fail"])
+    prop = lambda b, t: float(losses.total_loss(out, b, cfg.model, t, 3.0)[1]["prop"])
+    assert fail(far_labels, cfg.train) == fail(batch, cfg.train)
+    assert fail(far_labels, longer) != fail(batch, longer)
+    assert prop(far_targets, longer) == prop(batch, longer)
+    beyond = batch._replace(labels=batch.labels.at[:, 6:].set(1.0 - batch.labels[:, 6:]))
+    assert fail(beyond, longer) == fail(batch, longer)  # 3.5 s and 4 s lie beyond 3 s
+    with pytest.raises(ValueError, match="risk_horizon_s"):
+        dataclasses.replace(cfg.train, risk_horizon_s=-1.0)
+
+
 def test_total_loss_combines_terms_with_paper_weights():
     cfg = config.tiny()
     batch, out = _batch_and_outputs(cfg.model, 0.1)

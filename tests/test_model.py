@@ -170,6 +170,23 @@ def test_action_blocks_start_as_identity_then_read_the_current_action():
     assert float(jnp.abs(step(params, actions[:t]) - step(params, other)).max()) > 1e-4
 
 
+@pytest.mark.parametrize("pool", ["mean", "patches"])
+def test_patch_pooled_heads_see_where_in_the_view(pool):
+    """head_pool "patches": the physical heads read every patch, so swapping two patches of h_t (a rock moved
+    from dead ahead to beside) changes the predicted risk; the paper's mean pool cannot tell."""
+    cfg = dataclasses.replace(config.tiny().model, head_pool=pool)
+    params = model.init_params(jax.random.key(0), cfg)
+    h = jax.random.normal(jax.random.key(1), (cfg.num_tokens, cfg.width))
+    tokens = jnp.zeros((cfg.num_tokens, cfg.token_dim))
+    cond = jnp.ones((cfg.proprio_embed_dim,))
+    risk = lambda x: float(model.readout(params, cfg, x, x, cond, tokens).risk_logit)
+    swapped = h[jnp.array([1, 0] + list(range(2, cfg.num_tokens)))]
+    moved = abs(risk(h) - risk(swapped))
+    assert moved > 1e-4 if pool == "patches" else moved < 1e-5
+    with pytest.raises(ValueError, match="head_pool"):
+        dataclasses.replace(cfg, head_pool="max")
+
+
 def test_teacher_forced_step_one_equals_rollout_step_one(tiny_cfg, tiny_params):
     cfg = tiny_cfg.model
     t = cfg.context_frames

@@ -16,6 +16,7 @@ from typing import Any
 from feelwm_jax.schema import ACTION_DIM
 
 ACTION_INPUTS = ("increments", "rates")  # ModelConfig.action_input
+HEAD_POOLS = ("mean", "patches")  # ModelConfig.head_pool
 
 # Step durations of the planner's H-step rollout: 8 steps spanning 3.4 s (paper). The planner's default
 # (plan.PlannerConfig) and the training schedule that mirrors it (TrainConfig.step_schedules_s).
@@ -64,6 +65,10 @@ class ModelConfig:
     # the visual pathway. Measured on the synthetic source (README, "Physical heads"): with "joint" the
     # full model's visual loss is 2.6x the w/o-proprio model's and shuffling its actions costs only 1.4x.
     head_coupling: str = "probe"
+    # What the physical heads read of h_t: "mean" (the paper: the mean over patches, "what the robot will
+    # undergo is a property of the whole view") or "patches" (ours: every patch, layer-normed and
+    # concatenated, so the heads also see where in the view a thing is, e.g. a rock dead ahead or beside).
+    head_pool: str = "mean"
     # The visual head predicts the next frame's tokens (False, the paper) or their change from the current
     # frame's (True, ours, the default: next = current + head). On the synthetic source (eval.fidelity, tiny,
     # 300 steps) the direct head predicted the first 0.1 s step 3.1x worse than copying the current frame;
@@ -100,6 +105,8 @@ class ModelConfig:
             raise ValueError(f"action_input must be one of {ACTION_INPUTS}, got {self.action_input!r}")
         if self.head_coupling not in ("joint", "probe"):
             raise ValueError(f"head_coupling must be 'joint' or 'probe', got {self.head_coupling!r}")
+        if self.head_pool not in HEAD_POOLS:
+            raise ValueError(f"head_pool must be one of {HEAD_POOLS}, got {self.head_pool!r}")
 
     @property
     def variant(self) -> str:
@@ -129,9 +136,11 @@ class ModelConfig:
 
     @property
     def head_input_dim(self) -> int:
-        """Input width of the pooled physical heads: D, plus the proprio embedding for probe heads."""
+        """Input width of the physical heads: D (x the tokens per frame with head_pool "patches"), plus the
+        proprio embedding for probe heads."""
         skip = self.head_coupling == "probe" and self.proprio_input
-        return self.width + (self.proprio_embed_dim if skip else 0)
+        pooled = self.width * (self.tokens_per_frame if self.head_pool == "patches" else 1)
+        return pooled + (self.proprio_embed_dim if skip else 0)
 
     @property
     def cond_dim(self) -> int:
@@ -162,6 +171,9 @@ class TrainConfig:
     # the dataset sets: 4 wheeled, 5 legged).
     prop_channel_weights: tuple[float, ...] = ()
     physical_horizon_s: float = 1.0  # H_p: physical losses only on steps within 1 s (paper)
+    # The failure loss's own horizon (ours; 0 = H_p, the paper's shared mask). The planner averages the
+    # predicted risk over its whole 3.4 s rollout, whose last three steps lie beyond H_p.
+    risk_horizon_s: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
     # sample): the planner's, so the model also trains on the mixed-duration windows it is asked to roll out.
@@ -181,6 +193,8 @@ class TrainConfig:
             raise ValueError("need 0 <= tf_hold_frac <= tf_decay_end_frac <= 1")
         if any(dt <= 0 for dt in self.step_durations_s + sum(self.step_schedules_s, ())):
             raise ValueError(f"step durations must be positive, got {self.step_durations_s} {self.step_schedules_s}")
+        if self.risk_horizon_s < 0:
+            raise ValueError(f"risk_horizon_s must be >= 0 (0: physical_horizon_s), got {self.risk_horizon_s}")
         if self.grad_clip_scope not in ("global", "module"):
             raise ValueError(f"grad_clip_scope must be 'global' or 'module', got {self.grad_clip_scope!r}")
 

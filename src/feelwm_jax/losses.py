@@ -92,7 +92,8 @@ def total_loss(
             )
         pmask = physical_mask(batch, model_cfg, train_cfg.physical_horizon_s)
         l_prop = proprio_loss(outputs.proprio, batch.targets, pmask, jnp.array(weights, jnp.float32))
-        l_fail = failure_loss(outputs.risk_logit, batch.labels, pmask, pos_weight)
+        fmask = pmask if not train_cfg.risk_horizon_s else physical_mask(batch, model_cfg, train_cfg.risk_horizon_s)
+        l_fail = failure_loss(outputs.risk_logit, batch.labels, fmask, pos_weight)
         loss = loss + train_cfg.lambda_prop * l_prop + train_cfg.lambda_fail * l_fail
         terms.update(prop=l_prop, fail=l_fail)
     return loss, terms

@@ -277,8 +277,9 @@ def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array
         next_tokens = tokens_last + next_tokens
     if not cfg.physical_heads:
         return StepOutput(next_tokens, None, None)
-    # What the robot will undergo is a property of the whole view: pool across patches first.
-    pooled = jnp.mean(h, axis=0)
+    # What the robot will undergo is a property of the whole view: pool across patches first (the paper), or
+    # keep every patch (ModelConfig.head_pool "patches": where in the view a hazard lies).
+    pooled = jnp.mean(h, axis=0) if cfg.head_pool == "mean" else h
     probe = cfg.head_coupling == "probe"
     if probe:  # the physical losses do not train the visual pathway (ModelConfig.head_coupling)
         pooled = jax.lax.stop_gradient(pooled)
@@ -286,7 +287,7 @@ def readout(params: Params, cfg: ModelConfig, h: jax.Array, x_in_last: jax.Array
         raise ValueError("probe heads of a model with proprio input need the current frame's proprio embedding")
 
     def head(p):
-        z = nn.layernorm(p["norm"], pooled, eps)
+        z = nn.layernorm(p["norm"], pooled, eps).reshape(-1)  # per patch with "patches", then concatenated
         return nn.mlp(p["mlp"], jnp.concatenate([z, cond_last]) if probe and cfg.proprio_input else z)
 
     return StepOutput(next_tokens, head(params["head_proprio"]), head(params["head_risk"])[0])
