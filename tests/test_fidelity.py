@@ -73,7 +73,7 @@ def test_ranking_summary_on_toy_rollouts():
     risk = cf.risk_summary(steps, np.arange(12).reshape(2, 6) >= 9)
     assert risk["risk_auc"] == 1.0 and risk["risk_counts"] == {"failing": 3, "safe": 9}
     assert risk["risk_auc_per_step"] == [1.0, 0.5] and risk["risk_states_mixed"] == 1
-    assert risk["risk_auc_within_state"] == 1.0
+    assert risk["risk_auc_within_state"] == 1.0 and [m[:3] for m in risk["risk_mixed_states"]] == [(1, 3, 1.0)]
     # Within a state: a model that ranks each pool's candidates backwards, but whose pools with failures sit
     # higher overall, looks good pooled and is caught within each state.
     level = np.array([[0.0], [0.0], [0.0], [1.0]])

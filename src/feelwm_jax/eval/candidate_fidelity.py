@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -278,6 +279,9 @@ def risk_summary(step_risk: np.ndarray | None, failed: np.ndarray) -> dict:
     within = [roc_auc(failed[s], mean[s]) for s in mixed]
     return {"risk_auc": _finite(roc_auc(failed.ravel(), mean.ravel())), "risk_counts": counts,
             "risk_auc_within_state": mean_finite(within) if within else None, "risk_states_mixed": len(mixed),
+            # each mixed state: (index, failing candidates, AUC, the risk's spread there: what z(r_fail) divides)
+            "risk_mixed_states": [(s, int(failed[s].sum()), round(float(a), 3), round(float(np.std(mean[s])), 4))
+                                  for s, a in zip(mixed, within, strict=True)],
             "risk_auc_per_step": [_finite(roc_auc(failed.ravel(), step_risk[..., h].ravel()))
                                   for h in range(step_risk.shape[-1])]}
 
@@ -303,10 +307,12 @@ def _summaries(sim, risk, true_sim, turn, arc_sim, arc_risk, arc_true, yaw_rates
 
 def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats, pcfg: plan_mod.PlannerConfig,
                        cfg: CandidateFidelityConfig = CandidateFidelityConfig(), env_cfg: EnvConfig | None = None,
-                       log=say) -> dict:
+                       log=say, arrays_out=None) -> dict:
     """Ranking fidelity of every model in ``models`` (name -> (params, ModelConfig)) on each route
     (``goals``: route name -> GoalSet, as the closed loop records them). Returns {route: {"states",
-    "true_spread", "failure_rate", "models": {name: ranking_summary | risk_summary}}}."""
+    "true_spread", "failure_rate", "models": {name: ranking_summary | risk_summary}}}. ``arrays_out``: a folder
+    that also gets ``ranking_ROUTE.npz``, every state's candidates (true similarity, physics failure, heading
+    change; each model's predicted similarity and per-step risk, in ``names`` order), for analysis without a rerun."""
     frames = {m.context_frames for _, m in models.values()}
     if len(frames) != 1:
         raise ValueError(f"the models disagree on context frames: {sorted(frames)}")
@@ -383,6 +389,14 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
                                **risk_summary(rk_steps, fl)}
             if name in start:
                 per_model[name]["start"] = start[name]
+        if arrays_out is not None:
+            arrays = {"names": np.array(list(pred)), "state_poses": np.array(where, np.float32).reshape(-1, 4),
+                      "true_similarity": ts, "failed": fl, "turn": tn}
+            for i, (sims, risks) in enumerate(pred.values()):
+                arrays[f"similarity_{i}"] = np.concatenate(sims)
+                if risks[0] is not None:
+                    arrays[f"risk_steps_{i}"] = np.concatenate(risks)
+            np.savez_compressed(Path(arrays_out) / f"ranking_{r.route.name}.npz", **arrays)
         out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates, "driver": driver.name,
                              "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,
                              "failure_rate": float(fl.mean()) if fl.size else None,

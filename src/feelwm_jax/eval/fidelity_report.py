@@ -7,7 +7,8 @@
 
 ``OUT/fidelity.json`` holds every number (rewritten after each stage: a crash keeps what was measured),
 ``OUT/fidelity_loss.png`` the per-step curves, ``OUT/fidelity_ranking.png`` the per-route Spearman and
-``OUT/fidelity_arcs.png`` the arc sweep (similarity vs yaw rate, predicted and true, driving and start states).
+``OUT/fidelity_arcs.png`` the arc sweep (similarity vs yaw rate, predicted and true, driving and start states),
+``OUT/ranking_ROUTE.npz`` the ranking's per-candidate arrays.
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def evaluate_fidelity(models: dict, routes, out, pcfg: plan_mod.PlannerConfig, r
                                  env_cfg=env_cfg, log=log)
     for r in routes:
         got = candidate_fidelity({n: (m.params, m.model_cfg) for n, m in models.items()}, [r], goals, encoder,
-                                 stats, pcfg, ranking_cfg, env_cfg=env_cfg, log=log)
+                                 stats, pcfg, ranking_cfg, env_cfg=env_cfg, log=log, arrays_out=out)
         result["ranking"].update(got)
         _write(out / "fidelity.json", result)
     if result["ranking"]:
