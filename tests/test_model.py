@@ -185,6 +185,12 @@ def test_patch_pooled_heads_see_where_in_the_view(pool):
     assert moved > 1e-4 if pool == "patches" else moved < 1e-5
     with pytest.raises(ValueError, match="head_pool"):
         dataclasses.replace(cfg, head_pool="max")
+    # With the resampler the heads read h_t after it is restored to the N-token grid.
+    rcfg = dataclasses.replace(cfg, resampler_latents=2)
+    rparams = model.init_params(jax.random.key(0), rcfg)
+    x_in = jax.random.normal(jax.random.key(2), (cfg.num_tokens, cfg.width))
+    out = model.readout(rparams, rcfg, h[:2], x_in, cond, tokens)
+    assert out.risk_logit.shape == () and np.isfinite(float(out.risk_logit))
 
 
 def test_teacher_forced_step_one_equals_rollout_step_one(tiny_cfg, tiny_params):

@@ -139,7 +139,7 @@ class ModelConfig:
         """Input width of the physical heads: D (x the tokens per frame with head_pool "patches"), plus the
         proprio embedding for probe heads."""
         skip = self.head_coupling == "probe" and self.proprio_input
-        pooled = self.width * (self.tokens_per_frame if self.head_pool == "patches" else 1)
+        pooled = self.width * (self.num_tokens if self.head_pool == "patches" else 1)  # h_t is back on the N-grid
         return pooled + (self.proprio_embed_dim if skip else 0)
 
     @property
