@@ -102,7 +102,7 @@ def cmd_eval_fidelity(args) -> int:
         ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
                                           snapshot_every_s=args.snapshot_every, seed=args.seed + 1,
                                           start_lateral_m=args.start_lateral, start_yaw_rad=args.start_yaw,
-                                          start_state=not args.no_start_state)
+                                          start_state=not args.no_start_state, save_tokens=args.save_tokens)
         if args.batches < 1 or args.batch_size < 2:
             raise ValueError("--batches must be >= 1 and --batch-size >= 2 (the shuffle gap pairs samples)")
         models = {}
@@ -334,6 +334,9 @@ def _register_eval(add) -> None:
                    "that veered off plans")
     f.add_argument("--start-lateral", type=float, default=0.3, help="m: ... and shifted sideways by up to this")
     f.add_argument("--no-start-state", action="store_true", help="do not score the drives' first state")
+    f.add_argument("--save-tokens", action="store_true",
+                   help="also write every candidate's true and predicted endpoint tokens and the goal tokens into "
+                   "OUT/ranking_ROUTE.npz (float16), to score other goal terms on the same states")
     f.add_argument("--driver", default="reference", choices=["reference", "model"],
                    help="who drives between the scored states: 'reference' (the reference-line follower) or "
                    "'model' (the first --ckpt, planning in closed loop as eval closed-loop does: the states its "

@@ -62,6 +62,9 @@ class CandidateFidelityConfig:
     # The score's risk weight: the model driver plans with it, and "score" ranks the planner's whole predicted
     # score S = z(s_goal) - lambda z(r_fail) (what the CEM selects by) against the true similarity.
     lambda_fail: float = 1.0
+    # Also write every candidate's endpoint tokens (true and each model's predicted) and the goal tokens into
+    # ranking_ROUTE.npz (float16), so other goal terms can be scored on the same states without a rerun.
+    save_tokens: bool = False
 
     def __post_init__(self):
         if self.worlds < 1 or self.snapshots < 1 or self.snapshot_every_s <= 0:
@@ -191,19 +194,26 @@ class _Route:
 
     def _true_similarity(self, ls: LoopState, actions):
         """True endpoint similarity [n, K] of candidates ``actions`` [n, K, H, 4] (views only, no physics)."""
+        return self._true_views(ls, actions)[0]
+
+    def _true_views(self, ls: LoopState, actions):
+        """(true endpoint similarity [n, K], the endpoint tokens [n, K, N, E])."""
         goal = self.loop.current_goal_tokens(ls.goal_index)
         views = endpoint_views(self.views, self.encoder, pose3(ls.env.obs["pose"]), actions)
-        return jax.vmap(lambda f, g: similarity.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
+        sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, self.pcfg.goal_objective))(views.final_tokens, goal)
+        return sim, views.final_tokens
 
     def _truth(self, ls: LoopState, actions, rates):
-        """Every world's candidates [n, K]: true endpoint similarity, physics failure, and how far the physics
-        ended from the kinematic endpoint (m; the controller's tracking over the plan)."""
-        sim = self._true_similarity(ls, actions)
+        """Every world's candidates [n, K]: true endpoint similarity, physics failure, how far the physics
+        ended from the kinematic endpoint (m; the controller's tracking over the plan), and the true endpoint
+        tokens [n, K, N, E] with the goal tokens [n, N, E]."""
+        sim, tokens = self._true_views(ls, actions)
         pose = pose3(ls.env.obs["pose"])
         failed, end = drive_candidates(self.physics, self.physics_base, ls.env,
                                        control_actions(rates, self.pcfg, self.env.cfg.control_dt))
         kin = ctl.compose_pose_changes(jnp.repeat(pose[:, None], actions.shape[1], axis=1), actions)
-        return sim, failed, jnp.linalg.norm(end[..., :2] - kin[..., :2], axis=-1)
+        goal = self.loop.current_goal_tokens(ls.goal_index)
+        return sim, failed, jnp.linalg.norm(end[..., :2] - kin[..., :2], axis=-1), tokens, goal
 
 
 def _predictor(loop: ClosedLoop, mcfg, pcfg):
@@ -212,14 +222,15 @@ def _predictor(loop: ClosedLoop, mcfg, pcfg):
         out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
         goal = loop.current_goal_tokens(ls.goal_index)
         sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
-        return sim, out.risk  # risk per horizon step [n, K, H] (the score's r_fail is its mean)
+        # risk per horizon step [n, K, H] (the score's r_fail is its mean); predicted endpoint tokens [n, K, N, E]
+        return sim, out.risk, out.final_tokens
 
     return jax.jit(predict)
 
 
 def _mean_risk(pred: tuple) -> tuple:
-    """(similarity, per-step risk [n, K, H] | None) -> (similarity, the score's r_fail [n, K] | None)."""
-    sim, risk = pred
+    """(similarity, per-step risk [n, K, H] | None, ...) -> (similarity, the score's r_fail [n, K] | None)."""
+    sim, risk = pred[:2]
     return sim, None if risk is None else risk.mean(-1)
 
 
@@ -333,6 +344,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
         key = jax.random.key(cfg.seed + 2)
         true_sim, failed, tracking, turns, pred = [], [], [], [], {name: ([], []) for name in models}
+        tokens = {"true_tokens": [], "goal_tokens": [], **{f"tokens_{i}": [] for i in range(len(models))}}
         where = []  # each scored state's (x, y, yaw) and the goal image it plans toward
         start = {}
         sweep = arc_rates(pcfg)
@@ -345,7 +357,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
             key, sub = jax.random.split(key)
             rates = first_iteration_rates(sub, pcfg, cfg.worlds)
             actions = plan_mod.to_actions(rates, pcfg)
-            sim, fail, gap = jax.device_get(r.truth(ls, actions, rates))
+            sim, fail, gap, true_tok, goal_tok = jax.device_get(r.truth(ls, actions, rates))
             turn = np.asarray(jax.device_get(jnp.sum(actions[..., 2], -1)))
             live = ~np.asarray(jax.device_get(ls.env.done)) & (np.asarray(ls.env.info["episode"]) == 0)
             keep = lambda x, live=live: None if x is None else np.asarray(x)[live]
@@ -369,7 +381,12 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
             tracking.append(gap[live][~fail[live]])
             turns.append(turn[live])
             arc_true.append(a_true)
-            for name, (s, risk) in preds.items():
+            if cfg.save_tokens:
+                tokens["true_tokens"].append(np.asarray(true_tok)[live].astype(np.float16))
+                tokens["goal_tokens"].append(np.asarray(goal_tok)[live].astype(np.float16))
+                for i, name in enumerate(models):
+                    tokens[f"tokens_{i}"].append(preds[name][2].astype(np.float16))
+            for name, (s, risk, *_) in preds.items():
                 arc_pred[name].append(a_pred[name])
                 pred[name][0].append(s)
                 pred[name][1].append(risk)
@@ -396,6 +413,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
                 arrays[f"similarity_{i}"] = np.concatenate(sims)
                 if risks[0] is not None:
                     arrays[f"risk_steps_{i}"] = np.concatenate(risks)
+            if cfg.save_tokens:
+                arrays.update({k: np.concatenate(v) for k, v in tokens.items()})
             np.savez_compressed(Path(arrays_out) / f"ranking_{r.route.name}.npz", **arrays)
         out[r.route.name] = {"states": int(len(ts)), "candidates": pcfg.num_candidates, "driver": driver.name,
                              "true_spread": float(np.mean(np.std(ts, axis=1))) if len(ts) else None,

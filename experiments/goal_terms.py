@@ -1,0 +1,128 @@
+"""Which goal term ranks a world model's predicted endpoints the way the true views rank?
+
+Reads ``OUT/ranking_ROUTE.npz`` from ``feelwm eval fidelity --save-tokens``: every scored state's candidates
+with their true endpoint tokens, each model's predicted endpoint tokens and the goal tokens. The truth stays
+what the closed loop is judged by (the planner's goal term on the *true* views, ``true_similarity``); each
+goal term below scores the *predicted* tokens, and per model and term the script reports what decides the
+CEM's pick: Spearman per state against the truth, the true similarity of the predicted elites against the
+true elites' (``elite_regret``, 0 is perfect), and how far the predicted elites over-turn (``heading_bias``,
+``abs_turn_of_elites`` against the true elites').
+
+Why: a model whose predictions of large turns are blurrier than its predictions of small ones (each
+prediction nearer the average view) looks closer to the goal under a distance term, so the planner prefers
+turning away (README: "The full model circles before hill's goal 2"). The terms:
+
+* ``neg_l1``, ``neg_l2``, ``cosine``: ``similarity.goal_score`` (the planner's default is neg_l1);
+* ``contrast_pool``: neg_l1 to the goal minus neg_l1 to the pool's mean prediction (how much nearer the
+  goal a candidate's view is than the average candidate's; a blurred view is near both);
+
+    python experiments/goal_terms.py --ranking runs/fid_hill_early3/ranking_hill-to-goal1.npz \
+        --out runs/fid_hill_early3/goal_terms.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TERMS = ("neg_l1", "neg_l2", "cosine", "contrast_pool")
+
+
+def _layer_norm(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    mu = x.mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
+
+
+def score(term: str, pred: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Goal term of each candidate [S, K] from predicted endpoint tokens [S, K, N, E] and goal tokens [S, N, E]
+    (higher is closer). neg_l1 / neg_l2 / cosine are ``similarity.goal_score``'s."""
+    pred, goal = np.asarray(pred, np.float32), np.asarray(goal, np.float32)
+    if term == "cosine":
+        dot = np.sum(pred * goal[:, None], -1)
+        norm = np.linalg.norm(pred, axis=-1) * np.linalg.norm(goal, axis=-1)[:, None]
+        return np.mean(dot / np.maximum(norm, 1e-8), -1)
+    p, g = _layer_norm(pred), _layer_norm(goal)[:, None]
+    if term == "neg_l1":
+        return -np.mean(np.abs(p - g), (-2, -1))
+    if term == "neg_l2":
+        return -np.mean((p - g) ** 2, (-2, -1))
+    if term == "contrast_pool":
+        mean = p.mean(1, keepdims=True)
+        return -np.mean(np.abs(p - g), (-2, -1)) + np.mean(np.abs(p - mean), (-2, -1))
+    raise ValueError(f"goal term must be one of {TERMS}, got {term!r}")
+
+
+def judge(pred_score: np.ndarray, true_sim: np.ndarray, turn: np.ndarray, elite_fraction: float = 0.1) -> dict:
+    """What the CEM would pick by ``pred_score`` [S, K], judged by ``true_sim`` [S, K]."""
+    from feelwm_jax.eval.candidate_fidelity import ranking_summary
+
+    out = ranking_summary(pred_score, true_sim, elite_fraction, turn)
+    m = max(1, int(round(elite_fraction * pred_score.shape[1])))
+    rows = np.arange(len(pred_score))[:, None]
+    top_p, top_t = np.argsort(-pred_score, 1)[:, :m], np.argsort(-true_sim, 1)[:, :m]
+    regret = true_sim[rows, top_t].mean(1) - true_sim[rows, top_p].mean(1)
+    return {"spearman": out["spearman"], "elite_overlap": out["elite_overlap"],
+            "elite_regret": float(regret.mean()), "elite_regret_per_state": [round(float(r), 4) for r in regret],
+            "heading_bias_rad": out.get("heading_bias_rad"),
+            "abs_turn_of_elites_rad": float(np.abs(turn[rows, top_p]).mean()),
+            "abs_turn_of_true_elites_rad": float(np.abs(turn[rows, top_t]).mean())}
+
+
+def turn_bias(pred_score: np.ndarray, true_sim: np.ndarray, turn: np.ndarray, edges=(0.0, 0.5, 1.0, 1.5)) -> dict:
+    """Mean within-state z-scored (predicted - true) per |heading change| bin: > 0 where the term over-scores."""
+    z = lambda x: (x - x.mean(1, keepdims=True)) / np.maximum(x.std(1, keepdims=True), 1e-9)
+    bias, a = z(pred_score) - z(true_sim), np.abs(turn)
+    hi = list(edges[1:]) + [np.inf]
+    return {f"{lo:g}-{h:g}": (float(bias[(a >= lo) & (a < h)].mean()) if ((a >= lo) & (a < h)).any() else None)
+            for lo, h in zip(edges, hi, strict=True)}
+
+
+def goal_terms(arrays, terms=TERMS, elite_fraction: float = 0.1) -> dict:
+    missing = [k for k in ("true_tokens", "goal_tokens", "tokens_0") if k not in arrays]
+    if missing:
+        raise ValueError(f"the ranking arrays lack {missing}: rerun `feelwm eval fidelity` with --save-tokens")
+    true_sim, turn, goal = (np.asarray(arrays[k], np.float64) for k in ("true_similarity", "turn", "goal_tokens"))
+    out = {"states": int(len(true_sim)), "candidates": int(true_sim.shape[1]), "models": {}}
+    for i, name in enumerate(np.asarray(arrays["names"]).tolist()):
+        pred = np.asarray(arrays[f"tokens_{i}"], np.float32)
+        out["models"][name] = {t: {**judge(s := score(t, pred, goal).astype(np.float64), true_sim, turn,
+                                           elite_fraction),
+                                   "z_bias_by_abs_turn": turn_bias(s, true_sim, turn)} for t in terms}
+    # The same terms on the true views: how the truth itself is shaped (neg_l1 reproduces true_similarity).
+    true_tok = np.asarray(arrays["true_tokens"], np.float32)
+    out["true_views"] = {t: judge(score(t, true_tok, goal).astype(np.float64), true_sim, turn, elite_fraction)
+                         for t in terms}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ranking", required=True, help="ranking_ROUTE.npz of `feelwm eval fidelity --save-tokens`")
+    ap.add_argument("--terms", nargs="+", default=list(TERMS), choices=TERMS)
+    ap.add_argument("--out", help="JSON file (default: print only)")
+    args = ap.parse_args(argv)
+    if not Path(args.ranking).is_file():
+        print(f"error: no file {args.ranking}", file=sys.stderr)
+        return 2
+    try:
+        res = goal_terms(np.load(args.ranking), args.terms)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for name, per in res["models"].items():
+        for t, r in per.items():
+            print(f"{name:28s} {t:14s} spearman {r['spearman']:.3f}  elite regret {r['elite_regret']:.4f}  "
+                  f"|turn| elites {r['abs_turn_of_elites_rad']:.2f} (true {r['abs_turn_of_true_elites_rad']:.2f})  "
+                  f"z-bias by |turn| {r['z_bias_by_abs_turn']}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
