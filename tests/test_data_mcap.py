@@ -224,6 +224,11 @@ def test_stale_temp_files_do_not_count(tmp_path):
     assert list(scan_folder(tmp_path, "husky", "park", 3.0)[0]) == [0]  # no policy_config: line offset 0
     with pytest.raises(CollectError, match="'line_offset': '2.5'"):  # a resume must not mix the two
         scan_folder(tmp_path, "husky", "park", 3.0, line_offset=2.5)
+    with pytest.raises(CollectError, match="'start_yaw': '3.1'"):  # nor two start-heading spreads
+        scan_folder(tmp_path, "husky", "park", 3.0, start_yaw=3.1)
+    meta = {**rec.meta, "start": "park", "episode_seconds": "3", "env_config": json.dumps({"start_noise_yaw": 3.1})}
+    write_episode(tmp_path / "episode_00000.mcap", dataclasses.replace(rec, meta=meta))
+    assert list(scan_folder(tmp_path, "husky", "park", 3.0, start_yaw=3.1)[0]) == [0]
 
 
 # ------------------------------------------------------------------------------------------ bad input
@@ -341,3 +346,11 @@ def test_gap_in_the_100hz_stream(good, tmp_path):
     gone = ("/imu", "/joint_states", "/odom")
     bad = _copy(path, tmp_path / "gap.mcap", keep=lambda topic, i: not (topic in gone and i == 200))
     _raises(bad, "/imu", 2.02, match="gap of 20.0 ms")
+
+
+def test_collect_refuses_a_start_heading_spread_past_pi(tmp_path):
+    from feelwm_jax.data.collect import CollectError, collect
+
+    with pytest.raises(CollectError, match=r"start_yaw must lie in \[0, pi\]"):
+        collect(tmp_path, 1, 3.0, route="park", start_yaw=4.0)
+    assert not list(tmp_path.glob("*.mcap"))  # refused before anything is compiled or written

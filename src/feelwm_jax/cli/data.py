@@ -12,6 +12,7 @@ from feelwm_jax.data import collect as collect_mod
 from feelwm_jax.data.dataset import DatasetError, build_dataset
 from feelwm_jax.data.import_ros import ImportConfig, TopicMap, import_logs
 from feelwm_jax.data.import_tartandrive import import_runs
+from feelwm_jax.sim.env import EnvConfig
 from feelwm_jax.sim.explore import ExploreConfig
 from feelwm_jax.sim.routes import list_routes
 from feelwm_jax.sim.spec import SpecError
@@ -151,7 +152,7 @@ def cmd_collect(args) -> int:
     try:
         s = collect_mod.collect(args.out, args.episodes, args.seconds, route=args.route, robot=args.robot,
                                 num_worlds=args.worlds, seed=args.seed, chunk_seconds=args.chunk_seconds,
-                                explore=explore)
+                                explore=explore, start_yaw=args.start_yaw)
     except (collect_mod.CollectError, SpecError) as e:
         raise UserError(str(e)) from e
     run = s["this_run"]
@@ -179,6 +180,9 @@ def _register_collect(add) -> None:
     c.add_argument("--line-offset", type=float, default=0.0,
                    help="m: follow and wander segments track the reference line shifted sideways by up to this "
                         "(drawn per segment), for data at the off-line states a closed loop visits")
+    c.add_argument("--start-yaw", type=float, default=EnvConfig.start_noise_yaw,
+                   help="rad: each episode starts turned from the line's heading by up to this (uniform; pi: any "
+                        "heading), for data facing away from the route, where a closed loop that turned plans")
     c.set_defaults(func=cmd_collect)
 
 

@@ -164,11 +164,17 @@ def _line_offset(meta: dict) -> str:
     return f"{float(json.loads(meta.get('policy_config') or '{}').get('line_offset', 0.0)):g}"
 
 
+def _start_yaw(meta: dict) -> str:
+    """The start-heading noise an episode was collected with (EnvConfig's default for files written before)."""
+    env = json.loads(meta.get("env_config") or "{}")
+    return f"{float(env.get('start_noise_yaw', EnvConfig.start_noise_yaw)):g}"
+
+
 def scan_folder(out, robot: str, start: str, episode_seconds: float,
-                line_offset: float = 0.0) -> tuple[dict[int, dict], int]:
+                line_offset: float = 0.0, start_yaw: float = EnvConfig.start_noise_yaw) -> tuple[dict[int, dict], int]:
     """Metadata of the complete episodes in ``out`` and the number of stale temporary files removed.
     Raises CollectError for an unreadable file or one collected with other settings (a resume with another
-    ``line_offset`` would mix two data distributions in one folder)."""
+    ``line_offset`` or ``start_yaw`` would mix two data distributions in one folder)."""
     out = Path(out)
     stale = list(out.glob(f"{mcap_io.TMP_PREFIX}episode_*{mcap_io.TMP_SUFFIX}"))
     for p in stale:
@@ -180,8 +186,8 @@ def scan_folder(out, robot: str, start: str, episode_seconds: float,
         except EpisodeError as e:
             raise CollectError(f"cannot resume into {out}: {e}; move the file away to continue") from e
         want = {"robot": robot, "start": start, "episode_seconds": f"{episode_seconds:g}",
-                "line_offset": f"{line_offset:g}"}
-        got = {**{k: m.get(k) for k in want}, "line_offset": _line_offset(m)}
+                "line_offset": f"{line_offset:g}", "start_yaw": f"{start_yaw:g}"}
+        got = {**{k: m.get(k) for k in want}, "line_offset": _line_offset(m), "start_yaw": _start_yaw(m)}
         if got != want:
             raise CollectError(f"cannot resume into {out}: {p.name} was collected with {got}, this run asks for "
                                f"{want}; choose another --out")
@@ -220,10 +226,11 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 
 
 def collect(out, episodes: int, seconds: float, route: str = "all", robot: str = "husky", num_worlds: int = 8,
-            seed: int = 0, chunk_seconds: float = 2.0, log=None, explore: ExploreConfig | None = None) -> dict:
+            seed: int = 0, chunk_seconds: float = 2.0, log=None, explore: ExploreConfig | None = None,
+            start_yaw: float = EnvConfig.start_noise_yaw) -> dict:
     """Collect until ``out`` holds ``episodes`` complete episode files, each world starting on ``route`` (or
-    a random route of the map: "all") and driven by the exploratory policy ``explore`` (default settings
-    when None); returns the summary dict."""
+    a random route of the map: "all") turned from the line's heading by up to ``start_yaw`` rad (uniform) and
+    driven by the exploratory policy ``explore`` (default settings when None); returns the summary dict."""
 
     if robot not in ROBOTS:  # the robots whose episodes mcap_io writes and reads
         raise CollectError(f"unknown robot {robot!r}; recordable: {', '.join(ROBOTS)}")
@@ -233,12 +240,14 @@ def collect(out, episodes: int, seconds: float, route: str = "all", robot: str =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    metas, stale = scan_folder(out, robot, route, seconds, explore.line_offset)
+    if not 0 <= start_yaw <= np.pi:
+        raise CollectError(f"start_yaw must lie in [0, pi] rad, got {start_yaw}")
+    metas, stale = scan_folder(out, robot, route, seconds, explore.line_offset, start_yaw)
     existing = len(metas)
     rounds = [int(m.get("round", 0)) for m in metas.values()]
     rnd = max(rounds) + 1 if rounds else 0
     next_id = max(metas) + 1 if metas else 0
-    env_cfg = EnvConfig(start=route, episode_seconds=seconds, robot=robot)
+    env_cfg = EnvConfig(start=route, episode_seconds=seconds, robot=robot, start_noise_yaw=float(start_yaw))
     base_meta = {
         "robot": robot, "world": env_cfg.world, "start": route, "episode_seconds": f"{seconds:g}",
         "seed": str(seed), "round": str(rnd), "worlds": str(num_worlds), "policy": "explore",
