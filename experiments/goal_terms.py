@@ -32,29 +32,22 @@ import numpy as np
 TERMS = ("neg_l1", "neg_l2", "cosine", "contrast_pool")
 
 
-def _layer_norm(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float32)
-    mu = x.mean(-1, keepdims=True)
-    return (x - mu) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
-
-
 def score(term: str, pred: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """Goal term of each candidate [S, K] from predicted endpoint tokens [S, K, N, E] and goal tokens [S, N, E]
-    (higher is closer). neg_l1 / neg_l2 / cosine are ``similarity.goal_score``'s."""
-    pred, goal = np.asarray(pred, np.float32), np.asarray(goal, np.float32)
-    if term == "cosine":
-        dot = np.sum(pred * goal[:, None], -1)
-        norm = np.linalg.norm(pred, axis=-1) * np.linalg.norm(goal, axis=-1)[:, None]
-        return np.mean(dot / np.maximum(norm, 1e-8), -1)
-    p, g = _layer_norm(pred), _layer_norm(goal)[:, None]
-    if term == "neg_l1":
-        return -np.mean(np.abs(p - g), (-2, -1))
-    if term == "neg_l2":
-        return -np.mean((p - g) ** 2, (-2, -1))
-    if term == "contrast_pool":
-        mean = p.mean(1, keepdims=True)
-        return -np.mean(np.abs(p - g), (-2, -1)) + np.mean(np.abs(p - mean), (-2, -1))
-    raise ValueError(f"goal term must be one of {TERMS}, got {term!r}")
+    (higher is closer): ``similarity.goal_score`` per state for its terms, plus ``contrast_pool``."""
+    import jax
+    import jax.numpy as jnp
+
+    from feelwm_jax import similarity
+
+    if term not in TERMS:
+        raise ValueError(f"goal term must be one of {TERMS}, got {term!r}")
+    pred, goal = jnp.asarray(pred, jnp.float32), jnp.asarray(goal, jnp.float32)
+    if term != "contrast_pool":
+        return np.asarray(jax.vmap(lambda p, g: similarity.goal_score(p, g, term))(pred, goal))
+    p = similarity._layer_norm(pred)  # the neg_l1 term's normalisation, so the two distances are alike
+    near_goal = np.asarray(jax.vmap(lambda q, g: similarity.goal_score(q, g, "neg_l1"))(pred, goal))
+    return near_goal + np.asarray(jnp.mean(jnp.abs(p - p.mean(1, keepdims=True)), axis=(-2, -1)))
 
 
 def judge(pred_score: np.ndarray, true_sim: np.ndarray, turn: np.ndarray, elite_fraction: float = 0.1) -> dict:
