@@ -10,6 +10,7 @@ passed it on its left. And the approach profile: over every step up to the close
 goal, binned by the distance to the goal image the loop followed then (``goal_index``), the mean heading
 minus the path's direction and minus the bearing to that goal (left > 0) and the mean signed offset, which
 shows where on each approach a loop turns away from its path; and the same means per goal image followed.
+And the time each episode followed each goal image (median, mean, episodes over 15 s): where loops circle.
 
     python experiments/goal_passes.py --traces runs/cl_C5visual_park_even/traces_park.npz \
         --goals runs/goals_even/goals_park_5m.npz --out runs/goal_passes_visual.json
@@ -89,6 +90,18 @@ def approach_profile(poses, goal_index, lengths, goals_xy, path_xy, bin_m: float
     return {"bin_m": bin_m, "bins": rows, "per_goal": per_goal}
 
 
+def time_per_goal(goal_index, lengths, dt: float, n_goals: int, long_s: float = 15.0) -> list[dict]:
+    """Seconds each episode (goal_index [E, T], lengths [E]) spent following each goal image over its whole
+    run, summarised per goal: median and mean over episodes and how many episodes followed it longer than
+    ``long_s`` (where a loop circles instead of going on)."""
+    goal_index, lengths = np.asarray(goal_index), np.asarray(lengths)
+    live = np.arange(goal_index.shape[1])[None] < lengths[:, None]
+    secs = np.stack([((goal_index == k) & live).sum(1) * dt for k in range(n_goals)], -1)  # [E, G]
+    return [{"goal": k, "median_s": round(float(np.median(secs[:, k])), 2),
+             "mean_s": round(float(secs[:, k].mean()), 2), f"episodes_over_{long_s:g}_s": int((secs[:, k] > long_s).sum())}
+            for k in range(n_goals)]
+
+
 def summarize(traces, goals, radius: float) -> dict:
     """Per method: every episode's closest distances and offsets, and counts at the last goal."""
     gxy, path = np.asarray(goals["xy"]), np.asarray(goals["traversal_xy"])
@@ -105,6 +118,8 @@ def summarize(traces, goals, radius: float) -> dict:
     for method, row in out.items():
         m = methods == method
         row["approach"] = approach_profile(traces["poses"][m], traces["goal_index"][m], traces["length"][m], gxy, path)
+        row["time_per_goal"] = time_per_goal(traces["goal_index"][m], traces["length"][m], float(traces["dt"]),
+                                             len(gxy))
         last = np.array(row.pop("_last"))
         miss = last[:, 0] > radius
         row |= {"within_radius": int((~miss).sum()), "left_of_last": int((last[:, 1] > 0).sum()),
@@ -137,6 +152,9 @@ def main(argv=None) -> int:
         for b in row["approach"]["per_goal"]:
             print(f"    goal {b['goal']:2d}: {b['heading_minus_path_rad']:+.3f} rad, {b['offset_m']:+.2f} m "
                   f"({b['steps']} steps)")
+        print("  time following each goal image (median / mean over episodes; episodes over 15 s):")
+        for g in row["time_per_goal"]:
+            print(f"    goal {g['goal']:2d}: {g['median_s']:5.1f} / {g['mean_s']:5.1f} s, {g['episodes_over_15_s']}")
     if args.out:
         args.out.write_text(json.dumps({"traces": str(args.traces), "goals": str(args.goals),
                                         "radius_m": args.radius, "methods": result}, indent=1))

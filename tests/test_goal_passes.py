@@ -40,7 +40,8 @@ def test_summary_counts_successes_and_left_misses_per_method(tmp_path):
         poses[i, :, 0] = t * end[0]
         poses[i, :, 1] = dy + t * (end[1] - dy)
     traces = {"method": np.array(["A", "A", "B"]), "episode": np.array([0, 1, 0]),
-              "length": np.array([40, 40, 40]), "poses": poses, "goal_index": np.zeros((3, 40), np.int32)}
+              "length": np.array([40, 40, 40]), "poses": poses, "goal_index": np.zeros((3, 40), np.int32),
+              "dt": np.float32(0.1)}
     goals = {"xy": GOALS, "traversal_xy": PATH}
     out = gp.summarize(traces, goals, radius=1.0)
     assert out["A"]["within_radius"] == 1 and out["A"]["misses_left"] == 1
@@ -80,3 +81,15 @@ def test_approach_profile_bins_the_heading_error_by_the_distance_to_the_goal_fol
     past[0, 39:45, 0] = 9.75 + 0.25 * np.arange(1, 7)  # drives on past the last goal: those steps are left out
     after = gp.approach_profile(past[:1], goal_index[:1], [45], goals, path, bin_m=1.0, max_m=6.0)
     assert sum(b["steps"] for b in after["bins"]) == 40  # the 39 before and x = 10 (the closest) itself
+
+
+def test_time_per_goal_counts_only_live_steps_and_flags_long_follows():
+    goal_index = np.zeros((3, 300), np.int32)
+    goal_index[0, 100:] = 1  # 10 s on goal 0, then 20 s on goal 1
+    goal_index[1, 50:] = 1  # 5 s on goal 0, then 5 s on goal 1 before its end at step 100
+    goal_index[1, 100:] = 2  # past its end: must not count
+    goal_index[2, :] = 2  # 30 s on goal 2
+    rows = gp.time_per_goal(goal_index, [300, 100, 300], dt=0.1, n_goals=3)
+    assert [r["mean_s"] for r in rows] == pytest.approx([5.0, 25 / 3, 10.0], abs=0.01)  # rounded to 0.01 s
+    assert [r["median_s"] for r in rows] == pytest.approx([5.0, 5.0, 0.0])
+    assert [r["episodes_over_15_s"] for r in rows] == [0, 1, 1]
