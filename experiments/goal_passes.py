@@ -98,7 +98,8 @@ def time_per_goal(goal_index, lengths, dt: float, n_goals: int, long_s: float = 
     live = np.arange(goal_index.shape[1])[None] < lengths[:, None]
     secs = np.stack([((goal_index == k) & live).sum(1) * dt for k in range(n_goals)], -1)  # [E, G]
     return [{"goal": k, "median_s": round(float(np.median(secs[:, k])), 2),
-             "mean_s": round(float(secs[:, k].mean()), 2), f"episodes_over_{long_s:g}_s": int((secs[:, k] > long_s).sum())}
+             "mean_s": round(float(secs[:, k].mean()), 2),
+             f"episodes_over_{long_s:g}_s": int((secs[:, k] > long_s).sum())}
             for k in range(n_goals)]
 
 

@@ -344,6 +344,24 @@ def test_batched_world_model_planner_runs_and_matches_plain(tiny_cfg, tiny_param
         planner_model.make_batched_planner(cfg, plan.PlannerConfig(step_durations_s=(0.1, 0.1, 0.1)))
 
 
+def test_rollout_steps_ends_in_the_planners_endpoint(tiny_cfg, tiny_params):
+    """The fidelity benchmark scores every horizon step with ``rollout_steps``: its last step is exactly what
+    the planner's ``world_model_rollout`` scores, and the steps before it are other (earlier) views."""
+    cfg, params = tiny_cfg.model, tiny_params["full"]
+    t = cfg.context_frames
+    k = jax.random.split(jax.random.key(4), 3)
+    ctx = planner_model.model_context(params, cfg, jax.random.normal(k[0], (t, cfg.num_tokens, cfg.token_dim)),
+                                      jax.random.normal(k[1], (t, cfg.proprio_window, cfg.proprio_channels)),
+                                      jnp.zeros((t - 1, 4)))
+    acts = jax.random.uniform(k[2], (5, cfg.horizon, 4))
+    tokens, risk = jax.jit(planner_model.rollout_steps(params, cfg))(ctx, acts)
+    end = jax.jit(planner_model.world_model_rollout(params, cfg))(ctx, acts)
+    assert tokens.shape == (5, cfg.horizon, cfg.num_tokens, cfg.token_dim) and risk.shape == (5, cfg.horizon)
+    np.testing.assert_array_equal(tokens[:, -1], end.final_tokens)
+    np.testing.assert_array_equal(risk, end.risk)
+    assert np.abs(tokens[:, 0] - tokens[:, -1]).max() > 1e-3
+
+
 def test_flop_counts_by_hand(tiny_cfg):
     from feelwm_jax.bench.model import candidate_step_flops
 

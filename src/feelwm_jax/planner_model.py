@@ -26,14 +26,26 @@ def model_context(params, cfg: ModelConfig, tokens, proprio, past_actions) -> Mo
     return ModelContext(encode_context(params, cfg, tokens, proprio), past_actions)
 
 
-def world_model_rollout(params, cfg: ModelConfig, fast: bool = True) -> Callable[[ModelContext, jax.Array], Rollout]:
-    """The Feel-WM rollout as a planner ``rollout_fn`` (exact shared-prefix path when ``fast``)."""
+def rollout_steps(params, cfg: ModelConfig, fast: bool = True) -> Callable:
+    """``(ctx, actions [K, H, 4]) -> (tokens [K, H, N, E] after every horizon step, risk [K, H] | None)``:
+    the rollout the planner scores, with its intermediate steps (the fidelity benchmark scores them too)."""
     fn = cand.rollout_candidates if fast else cand.rollout_candidates_plain
 
-    def rollout_fn(ctx: ModelContext, actions: jax.Array) -> Rollout:
+    def steps_fn(ctx: ModelContext, actions: jax.Array):
         out = fn(params, cfg, ctx.context, ctx.past_actions, actions)
-        risk = None if out.risk_logit is None else jax.nn.sigmoid(out.risk_logit)
-        return Rollout(out.tokens[:, -1], risk)
+        return out.tokens, None if out.risk_logit is None else jax.nn.sigmoid(out.risk_logit)
+
+    return steps_fn
+
+
+def world_model_rollout(params, cfg: ModelConfig, fast: bool = True) -> Callable[[ModelContext, jax.Array], Rollout]:
+    """The Feel-WM rollout as a planner ``rollout_fn`` (exact shared-prefix path when ``fast``): the goal term
+    reads the endpoint's tokens."""
+    steps_fn = rollout_steps(params, cfg, fast)
+
+    def rollout_fn(ctx: ModelContext, actions: jax.Array) -> Rollout:
+        tokens, risk = steps_fn(ctx, actions)
+        return Rollout(tokens[:, -1], risk)
 
     return rollout_fn
 

@@ -219,11 +219,13 @@ class _Route:
 def _predictor(loop: ClosedLoop, mcfg, pcfg):
     def predict(params, ls: LoopState, actions):
         ctx = loop.model_contexts(params, mcfg, ls)
-        out = jax.vmap(planner_model.world_model_rollout(params, mcfg))(ctx, actions)
+        tokens, risk = jax.vmap(planner_model.rollout_steps(params, mcfg))(ctx, actions)  # [n, K, H, N, E]
         goal = loop.current_goal_tokens(ls.goal_index)
-        sim = jax.vmap(lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective))(out.final_tokens, goal)
+        score = lambda f, g: similarity.goal_score(f, g, pcfg.goal_objective)
+        # the goal term at every horizon step [n, K, H]; its last step is the planner's s_goal
+        step_sim = jax.vmap(jax.vmap(score, in_axes=(1, None), out_axes=1))(tokens, goal)
         # risk per horizon step [n, K, H] (the score's r_fail is its mean); predicted endpoint tokens [n, K, N, E]
-        return sim, out.risk, out.final_tokens
+        return step_sim[..., -1], risk, tokens[:, :, -1], step_sim
 
     return jax.jit(predict)
 
@@ -323,7 +325,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
     (``goals``: route name -> GoalSet, as the closed loop records them). Returns {route: {"states",
     "true_spread", "failure_rate", "models": {name: ranking_summary | risk_summary}}}. ``arrays_out``: a folder
     that also gets ``ranking_ROUTE.npz``, every state's candidates (true similarity, physics failure, heading
-    change; each model's predicted similarity and per-step risk, in ``names`` order), for analysis without a rerun."""
+    change; each model's predicted similarity, its goal term at every horizon step and its per-step risk, in
+    ``names`` order), for analysis without a rerun."""
     frames = {m.context_frames for _, m in models.values()}
     if len(frames) != 1:
         raise ValueError(f"the models disagree on context frames: {sorted(frames)}")
@@ -344,6 +347,7 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         ls = r.loop.init(r.state0, jax.random.key(cfg.seed + 1))
         key = jax.random.key(cfg.seed + 2)
         true_sim, failed, tracking, turns, pred = [], [], [], [], {name: ([], []) for name in models}
+        step_sims = {name: [] for name in models}
         tokens = {"true_tokens": [], "goal_tokens": [], **{f"tokens_{i}": [] for i in range(len(models))}}
         where = []  # each scored state's (x, y, yaw) and the goal image it plans toward
         start = {}
@@ -386,7 +390,8 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
                 tokens["goal_tokens"].append(np.asarray(goal_tok)[live].astype(np.float16))
                 for i, name in enumerate(models):
                     tokens[f"tokens_{i}"].append(preds[name][2].astype(np.float16))
-            for name, (s, risk, *_) in preds.items():
+            for name, (s, risk, _, steps) in preds.items():
+                step_sims[name].append(steps)
                 arc_pred[name].append(a_pred[name])
                 pred[name][0].append(s)
                 pred[name][1].append(risk)
@@ -409,8 +414,9 @@ def candidate_fidelity(models: dict, routes, goals: dict, encoder, proprio_stats
         if arrays_out is not None:
             arrays = {"names": np.array(list(pred)), "state_poses": np.array(where, np.float32).reshape(-1, 4),
                       "true_similarity": ts, "failed": fl, "turn": tn}
-            for i, (sims, risks) in enumerate(pred.values()):
+            for i, (name, (sims, risks)) in enumerate(pred.items()):
                 arrays[f"similarity_{i}"] = np.concatenate(sims)
+                arrays[f"similarity_steps_{i}"] = np.concatenate(step_sims[name])  # [S, K, H]
                 if risks[0] is not None:
                     arrays[f"risk_steps_{i}"] = np.concatenate(risks)
             if cfg.save_tokens:
