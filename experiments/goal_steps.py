@@ -17,14 +17,13 @@ perfect) and the |turn| of the elites (``goal_terms.judge``).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from goal_terms import judge
+from goal_terms import judge, run_on_ranking
 
 
 def _row(score: np.ndarray, true_sim: np.ndarray, turn: np.ndarray, elite_fraction: float) -> dict:
@@ -60,19 +59,7 @@ def goal_steps(arrays, elite_fraction: float = 0.1) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ranking", required=True, help="ranking_ROUTE.npz of `feelwm eval fidelity`")
-    ap.add_argument("--out", help="JSON file (default: print only)")
-    args = ap.parse_args(argv)
-    if not Path(args.ranking).is_file():
-        print(f"error: no file {args.ranking}", file=sys.stderr)
-        return 2
-    try:
-        res = goal_steps(np.load(args.ranking))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def _report(res: dict) -> None:
     for name, per in res["models"].items():
         for part, r in [("all", per["all"])] + [(f"goal {g} ({v['states']} states)", v)
                                                   for g, v in per["per_goal"].items()]:
@@ -80,9 +67,14 @@ def main(argv=None) -> int:
             for k, (a, b) in enumerate(zip(r["step"], r["mean_from"], strict=True), 1):
                 print(f"   k={k}: {a['spearman']:.3f} / {a['elite_regret']:.4f}    mean from k: "
                       f"{b['spearman']:.3f} / {b['elite_regret']:.4f}")
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=1))
-    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ranking", required=True, help="ranking_ROUTE.npz of `feelwm eval fidelity`")
+    ap.add_argument("--out", help="JSON file (default: print only)")
+    args = ap.parse_args(argv)
+    return run_on_ranking(args.ranking, goal_steps, _report, args.out)
 
 
 if __name__ == "__main__":

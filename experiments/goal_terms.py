@@ -93,28 +93,39 @@ def goal_terms(arrays, terms=TERMS, elite_fraction: float = 0.1) -> dict:
     return out
 
 
+def run_on_ranking(ranking, analyse, report, out=None) -> int:
+    """The command-line body of the scripts that read ``ranking_ROUTE.npz``: ``analyse(arrays) -> dict``
+    (a ValueError is bad input), ``report(result)`` prints it, ``out`` gets it as JSON. Exit code 2 on bad
+    input."""
+    if not Path(ranking).is_file():
+        print(f"error: no file {ranking}", file=sys.stderr)
+        return 2
+    try:
+        res = analyse(np.load(ranking))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    report(res)
+    if out:
+        Path(out).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+def _report(res: dict) -> None:
+    for name, per in res["models"].items():
+        for t, r in per.items():
+            print(f"{name:28s} {t:14s} spearman {r['spearman']:.3f}  elite regret {r['elite_regret']:.4f}  "
+                  f"|turn| elites {r['abs_turn_of_elites_rad']:.2f} (true {r['abs_turn_of_true_elites_rad']:.2f})  "
+                  f"z-bias by |turn| {r['z_bias_by_abs_turn']}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ranking", required=True, help="ranking_ROUTE.npz of `feelwm eval fidelity --save-tokens`")
     ap.add_argument("--terms", nargs="+", default=list(TERMS), choices=TERMS)
     ap.add_argument("--out", help="JSON file (default: print only)")
     args = ap.parse_args(argv)
-    if not Path(args.ranking).is_file():
-        print(f"error: no file {args.ranking}", file=sys.stderr)
-        return 2
-    try:
-        res = goal_terms(np.load(args.ranking), args.terms)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    for name, per in res["models"].items():
-        for t, r in per.items():
-            print(f"{name:28s} {t:14s} spearman {r['spearman']:.3f}  elite regret {r['elite_regret']:.4f}  "
-                  f"|turn| elites {r['abs_turn_of_elites_rad']:.2f} (true {r['abs_turn_of_true_elites_rad']:.2f})  "
-                  f"z-bias by |turn| {r['z_bias_by_abs_turn']}")
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=1))
-    return 0
+    return run_on_ranking(args.ranking, lambda a: goal_terms(a, args.terms), _report, args.out)
 
 
 if __name__ == "__main__":
