@@ -45,7 +45,7 @@ def score(term: str, pred: np.ndarray, goal: np.ndarray) -> np.ndarray:
     pred, goal = jnp.asarray(pred, jnp.float32), jnp.asarray(goal, jnp.float32)
     if term != "contrast_pool":
         return np.asarray(jax.vmap(lambda p, g: similarity.goal_score(p, g, term))(pred, goal))
-    p = similarity._layer_norm(pred)  # the neg_l1 term's normalisation, so the two distances are alike
+    p = similarity.layer_norm(pred)  # the neg_l1 term's normalisation, so the two distances are alike
     near_goal = np.asarray(jax.vmap(lambda q, g: similarity.goal_score(q, g, "neg_l1"))(pred, goal))
     return near_goal + np.asarray(jnp.mean(jnp.abs(p - p.mean(1, keepdims=True)), axis=(-2, -1)))
 

@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from feelwm_jax import config, losses
 from feelwm_jax.batch import Batch
 from feelwm_jax.model import StepOutput
+from feelwm_jax.similarity import goal_score
 
 
 def test_visual_loss_hand_computed():
@@ -141,3 +143,29 @@ def test_total_loss_combines_terms_with_paper_weights():
     visual = dataclasses.replace(cfg.model, proprio_input=False, physical_heads=False)
     loss_v, terms_v = losses.total_loss(out._replace(proprio=None, risk_logit=None), batch, visual, cfg.train, 2.0)
     assert set(terms_v) == {"vis"} and float(loss_v) == float(terms["vis"])
+
+
+def test_goal_distance_is_the_planners_neg_l1_term():
+    pred = jax.random.normal(jax.random.key(0), (5, 6, 8))
+    goal = jax.random.normal(jax.random.key(1), (6, 8))
+    np.testing.assert_allclose(losses.goal_distance(pred, goal[None]), -goal_score(pred, goal, "neg_l1"), rtol=1e-6)
+
+
+def test_action_contrast_rewards_the_rollout_that_matches_the_recorded_future():
+    target = jax.random.normal(jax.random.key(0), (2, 3, 4, 8))
+    other = target + jax.random.normal(jax.random.key(1), target.shape)
+    mask = jnp.ones((2, 3))
+    right, wins_right = losses.action_contrast_loss(target, other, target, mask, 0.01)
+    wrong, wins_wrong = losses.action_contrast_loss(other, target, target, mask, 0.01)
+    assert float(wins_right) == 1.0 and float(wins_wrong) == 0.0
+    assert float(right) < 1e-6  # far past the margin: nothing left to learn
+    # Wrong way round: the smooth hinge is the distance gap itself (plus at most temperature * log 2).
+    gap = jnp.mean(losses.goal_distance(other, target))
+    assert abs(float(wrong) - float(gap)) < 0.01 * np.log(2) + 1e-6
+    # Masked steps do not count: only the first sample's first step, and there the recorded actions lose.
+    mixed = jnp.concatenate([other[:1], target[1:]])
+    only = jnp.zeros((2, 3)).at[0, 0].set(1.0)
+    _, wins = losses.action_contrast_loss(mixed, target, target, only, 0.01)
+    assert float(wins) == 0.0
+    with pytest.raises(ValueError, match="temperature"):
+        losses.action_contrast_loss(target, other, target, mask, 0.0)

@@ -13,6 +13,7 @@ import pytest
 from feelwm_jax import config, train
 from feelwm_jax.checkpoint import list_checkpoints
 from feelwm_jax.eval.fidelity import synthetic_fidelity
+from feelwm_jax.plan import PlannerConfig
 
 
 @pytest.mark.parametrize("frac,want", [(0.0, 1.0), (0.25, 1.0), (0.5, 0.75), (0.75, 0.5), (1.0, 0.5)])
@@ -168,3 +169,29 @@ def test_module_clipping_keeps_a_spike_in_one_module_from_shrinking_the_others()
     np.testing.assert_allclose(out["blocks"]["w"], 0.1)  # untouched: its own norm is 0.2
     glob, _ = optax.clip_by_global_norm(1.0).update(grads, optax.clip_by_global_norm(1.0).init(grads))
     assert float(glob["blocks"]["w"][0]) < 0.006  # the global norm scales it by 1/20
+
+
+def test_planner_prior_actions_keep_the_context_and_durations_and_stay_in_the_rate_limits(tiny_source):
+    batch = tiny_source.batch(0)
+    t = tiny_source.model.context_frames
+    planner = PlannerConfig()
+    other = train.planner_prior_actions(jax.random.key(0), batch.actions, t, planner)
+    np.testing.assert_array_equal(other[:, :t - 1], batch.actions[:, :t - 1])
+    np.testing.assert_array_equal(other[:, t - 1:, 3], batch.actions[:, t - 1:, 3])
+    rates = other[:, t - 1:, :3] / other[:, t - 1:, 3:]
+    assert np.all(rates >= np.asarray(planner.rate_low) - 1e-5)
+    assert np.all(rates <= np.asarray(planner.rate_high) + 1e-5)
+    assert float(jnp.std(rates[..., 2])) > 0.2  # yaw rates spread as the CEM's first iteration (std 0.5)
+
+
+def test_action_contrast_enters_the_train_step_with_its_weight(tiny_cfg, tiny_train):
+    """The same state and batch through the plain step and a step with the contrast at weight 1: the loss
+    differs by exactly the contrast term, which is reported with the share of steps the recorded actions win."""
+    cfg = dataclasses.replace(tiny_train.cfg, train=dataclasses.replace(tiny_train.cfg.train,
+                                                                         action_contrast_weight=1.0))
+    step = train.make_train_step(cfg, tiny_train.optimizer, 100)
+    batch = tiny_train.source.batch(3)
+    _, plain = tiny_train.train_step(tiny_train.fresh_state(), batch, jnp.float32(1.0))
+    _, m = step(tiny_train.fresh_state(), batch, jnp.float32(1.0))
+    assert float(m["loss_contrast"]) > 0 and 0.0 <= float(m["loss_contrast_wins"]) <= 1.0
+    np.testing.assert_allclose(float(m["loss"]), float(plain["loss"]) + float(m["loss_contrast"]), rtol=1e-5)

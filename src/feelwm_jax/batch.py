@@ -17,6 +17,16 @@ from feelwm_jax.config import ModelConfig
 from feelwm_jax.schema import ACTION_DIM
 
 
+class Views(NamedTuple):
+    """Counterfactual samples (``data.counterfactual``): recorded context, other future actions, the view the
+    camera would have had at their kinematic endpoint. C samples, independent of the batch's B."""
+
+    tokens: jax.Array  # [C, T+H, N, E] recorded frames (the rollout is autoregressive: only the T context frames count)
+    proprio: jax.Array  # [C, T+H, W, C] standardized proprio windows (likewise)
+    actions: jax.Array  # [C, T+H-1, 4] the recorded past actions, then the candidate's H future actions
+    end_tokens: jax.Array  # [C, N, E] the encoded view at the candidate's kinematic endpoint
+
+
 class Batch(NamedTuple):
     tokens: jax.Array  # [B, T+H, N, E] frozen-encoder patch tokens of every frame
     proprio: jax.Array  # [B, T+H, W, C] causal proprio window ending at each frame (standardized)
@@ -24,6 +34,7 @@ class Batch(NamedTuple):
     targets: jax.Array  # [B, H, P] z-scored physical target channels at each future frame
     labels: jax.Array  # [B, H] 1.0 where the step is unsafe (failure ahead), else 0.0
     valid: jax.Array  # [B, H] 1.0 for real steps, 0.0 past the episode's end
+    views: Views | None = None  # counterfactual endpoint views (TrainConfig.counterfactual_weight), or none
 
 
 def expected_shapes(cfg: ModelConfig, batch_size: int) -> dict[str, tuple[int, ...]]:
@@ -55,5 +66,12 @@ def check_batch(batch: Batch, cfg: ModelConfig) -> None:
             errors.append(f"{name}: expected shape {shape}, got {tuple(arr.shape)}")
         elif not jnp.issubdtype(arr.dtype, jnp.floating):
             errors.append(f"{name}: expected a floating dtype, got {arr.dtype}")
+    if batch.views is not None:
+        c = batch.views.tokens.shape[0]
+        want_views = {**{k: (c,) + v[1:] for k, v in want.items() if k in ("tokens", "proprio", "actions")},
+                      "end_tokens": (c, cfg.num_tokens, cfg.token_dim)}
+        for name, shape in want_views.items():
+            if tuple(getattr(batch.views, name).shape) != shape:
+                errors.append(f"views.{name}: expected shape {shape}, got {tuple(getattr(batch.views, name).shape)}")
     if errors:
         raise ValueError("bad batch for this model config:\n  " + "\n  ".join(errors))

@@ -174,6 +174,19 @@ class TrainConfig:
     # The failure loss's own horizon (ours; 0 = H_p, the paper's shared mask). The planner averages the
     # predicted risk over its whole 3.4 s rollout, whose last three steps lie beyond H_p.
     risk_horizon_s: float = 0.0
+    # Action-contrast ranking loss (ours; 0 = off, the paper's objective): each sample is also rolled out under
+    # future actions drawn as the planner's first CEM iteration draws them (same step durations, same teacher
+    # forcing), and the recorded future must be closer, in the planner's goal distance, to the rollout under
+    # the recorded actions (``losses.action_contrast_loss``). Temperature: the hinge's softness, in goal-distance
+    # units. Measured (README, "Counterfactual endpoint views"): 3,000 steps at weight 1 from C7off took hill's
+    # goal ranking from 0.47 (the same steps without it) to 0.07: the model tells the recorded actions from the
+    # others (held-out wins 0.86 -> 0.97) by sending the others' views away from every real view. Left off.
+    action_contrast_weight: float = 0.0
+    action_contrast_temperature: float = 0.01
+    # Counterfactual endpoint views (ours; 0 = off, the paper's objective; simulation only): a training source
+    # with ``data.counterfactual`` views adds the visual loss between the model's autoregressive endpoint
+    # under planner-prior actions and the rendered view at their kinematic endpoint, times this weight.
+    counterfactual_weight: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
     # sample): the planner's, so the model also trains on the mixed-duration windows it is asked to roll out.
@@ -195,6 +208,11 @@ class TrainConfig:
             raise ValueError(f"step durations must be positive, got {self.step_durations_s} {self.step_schedules_s}")
         if self.risk_horizon_s < 0:
             raise ValueError(f"risk_horizon_s must be >= 0 (0: physical_horizon_s), got {self.risk_horizon_s}")
+        if self.counterfactual_weight < 0:
+            raise ValueError(f"counterfactual_weight must be >= 0, got {self.counterfactual_weight}")
+        if self.action_contrast_weight < 0 or self.action_contrast_temperature <= 0:
+            raise ValueError("action_contrast_weight must be >= 0 and action_contrast_temperature > 0, got "
+                             f"{self.action_contrast_weight}, {self.action_contrast_temperature}")
         if self.grad_clip_scope not in ("global", "module"):
             raise ValueError(f"grad_clip_scope must be 'global' or 'module', got {self.grad_clip_scope!r}")
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from feelwm_jax.batch import Batch
 from feelwm_jax.config import ModelConfig, TrainConfig
 from feelwm_jax.model import StepOutput
+from feelwm_jax.similarity import layer_norm
 
 _EPS = 1e-8
 
@@ -70,6 +71,30 @@ def physical_mask(batch: Batch, cfg: ModelConfig, physical_horizon_s: float) -> 
     """Steps that are real and lie within H_p of the present: the shared physical-loss mask [B, H]."""
     within = step_times(batch.actions, cfg.context_frames) <= physical_horizon_s + 1e-6
     return batch.valid * within.astype(batch.valid.dtype)
+
+
+def goal_distance(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """The planner's neg_l1 goal term as a distance: mean |LN(pred) - LN(target)| over patches and channels.
+    pred/target [..., N, E] -> [...]."""
+    return jnp.mean(jnp.abs(layer_norm(pred) - layer_norm(target)), axis=(-2, -1))
+
+
+def action_contrast_loss(pred_true: jax.Array, pred_other: jax.Array, target: jax.Array, mask: jax.Array,
+                         temperature: float) -> tuple[jax.Array, jax.Array]:
+    """Ranking loss (ours): the recorded future must be closer, in the planner's goal distance, to the rollout
+    under the recorded actions than to the rollout of the same context under other actions.
+
+    Per step: temperature * softplus((d_true - d_other) / temperature), a smooth hinge at margin 0 in the units
+    of the goal distance (its gradient in d is at most 1). The recorded future plays the goal image and the two
+    rollouts two candidates: this is the planner's choice, supervised where the answer is known.
+    pred_* / target [B, H, N, E], mask [B, H] -> (loss, share of masked steps the recorded actions win)."""
+    if temperature <= 0:
+        raise ValueError(f"action contrast temperature must be positive, got {temperature}")
+    d_true = goal_distance(pred_true, target)
+    d_other = goal_distance(pred_other, target)
+    loss = masked_mean(temperature * jax.nn.softplus((d_true - d_other) / temperature), mask)
+    wins = masked_mean((d_true < d_other).astype(pred_true.dtype), mask)
+    return loss, wins
 
 
 def total_loss(

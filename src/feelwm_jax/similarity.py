@@ -23,7 +23,8 @@ def goal_similarity(final_tokens: jax.Array, goal_tokens: jax.Array) -> jax.Arra
 GOAL_OBJECTIVES = ("cosine", "neg_l1", "neg_l2")
 
 
-def _layer_norm(x: jax.Array) -> jax.Array:
+def layer_norm(x: jax.Array) -> jax.Array:
+    """Each token standardized over its channels, no affine parameters (the neg_l1 / neg_l2 normalisation)."""
     mu = jnp.mean(x, axis=-1, keepdims=True)
     return (x - mu) / jnp.sqrt(jnp.var(x, axis=-1, keepdims=True) + 1e-6)
 
@@ -32,7 +33,7 @@ def goal_score(final_tokens: jax.Array, goal_tokens: jax.Array, objective: str =
     """s_goal per candidate (higher is closer): final_tokens [K, N, E], goal_tokens [N, E] -> [K]."""
     if objective == "cosine":
         return goal_similarity(final_tokens, goal_tokens)
-    diff = _layer_norm(final_tokens) - _layer_norm(goal_tokens)[None]
+    diff = layer_norm(final_tokens) - layer_norm(goal_tokens)[None]
     if objective == "neg_l1":
         return -jnp.mean(jnp.abs(diff), axis=(-2, -1))
     if objective == "neg_l2":

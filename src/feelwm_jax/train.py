@@ -21,9 +21,10 @@ import optax
 from jax.sharding import Mesh
 
 from feelwm_jax import checkpoint, model, parallel
-from feelwm_jax.batch import Batch, check_batch
+from feelwm_jax.batch import Batch, Views, check_batch
 from feelwm_jax.config import Config, TrainConfig
-from feelwm_jax.losses import pos_weight_from_frequency, total_loss
+from feelwm_jax.losses import action_contrast_loss, pos_weight_from_frequency, total_loss, visual_loss
+from feelwm_jax.plan import PlannerConfig
 from feelwm_jax.stats import roc_auc
 
 
@@ -119,6 +120,29 @@ def batched_forward(params, cfg: Config, batch: Batch, teacher_force: jax.Array,
     return jax.vmap(fwd)(batch.tokens, batch.proprio, batch.actions, teacher_force, keys)
 
 
+def planner_prior_actions(key, actions: jax.Array, context_frames: int,
+                          planner: PlannerConfig | None = None) -> jax.Array:
+    """``actions`` [B, T+H-1, 4] with the H future steps redrawn as the planner's first CEM iteration draws its
+    candidates (rates ~ N(prior_mean, prior_std), clipped to the rate limits, independent per step) and
+    applied over each step's own recorded duration; the context's past actions are kept."""
+    planner = planner or PlannerConfig()
+    future = actions[:, context_frames - 1:]
+    mean, std = jnp.asarray(planner.prior_mean), jnp.asarray(planner.prior_std)
+    rates = mean + std * jax.random.normal(key, future.shape[:-1] + (3,))
+    rates = jnp.clip(rates, jnp.asarray(planner.rate_low), jnp.asarray(planner.rate_high))
+    dt = future[..., 3:]
+    return jnp.concatenate([actions[:, :context_frames - 1], jnp.concatenate([rates * dt, dt], -1)], axis=1)
+
+
+def counterfactual_loss(params, cfg: Config, views: Views) -> jax.Array:
+    """The visual loss between the autoregressive endpoint under the views' actions (no teacher forcing: only
+    the context is recorded, no dropout: the planner's rollout) and the rendered endpoint views."""
+    c = views.tokens.shape[0]
+    out = batched_forward(params, cfg, Batch(views.tokens, views.proprio, views.actions, None, None, None),
+                          jnp.zeros((c,), bool), None)
+    return visual_loss(out.tokens[:, -1:], views.end_tokens[:, None], jnp.ones((c, 1)), cfg.train.cosine_weight)
+
+
 def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_steps: int,
                     mesh: Mesh | None = None) -> Callable:
     """Jitted ``train_step(state, batch, pos_weight) -> (state, metrics)``; donates ``state``.
@@ -134,15 +158,31 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_
     def train_step(state: TrainState, batch: Batch, pos_weight) -> tuple[TrainState, dict]:
         check_batch(batch, cfg.model)
         b = batch.tokens.shape[0]
-        k_tf, k_drop = jax.random.split(jax.random.fold_in(base_key, state.step))
+        k_tf, k_drop, k_other = jax.random.split(jax.random.fold_in(base_key, state.step), 3)
         tf_prob = teacher_forcing_prob(state.step, total_steps, cfg.train)
         # ONE teacher-forcing decision per sample, for its whole multi-step rollout.
         teacher_force = jax.random.bernoulli(k_tf, tf_prob, (b,))
         keys = jax.random.split(k_drop, b) if cfg.model.dropout > 0 else None
 
+        contrast = cfg.train.action_contrast_weight
+        other = (batch._replace(actions=planner_prior_actions(k_other, batch.actions, cfg.model.context_frames))
+                 if contrast > 0 else None)
+
         def loss_fn(params):
             outputs = batched_forward(params, cfg, batch, teacher_force, keys)
-            return total_loss(outputs, batch, cfg.model, cfg.train, pos_weight)
+            loss, terms = total_loss(outputs, batch, cfg.model, cfg.train, pos_weight)
+            if other is not None:  # the same samples, teacher forcing and dropout, other actions
+                other_out = batched_forward(params, cfg, other, teacher_force, keys)
+                l_con, wins = action_contrast_loss(outputs.tokens, other_out.tokens,
+                                                   batch.tokens[:, cfg.model.context_frames:], batch.valid,
+                                                   cfg.train.action_contrast_temperature)
+                loss = loss + contrast * l_con
+                terms = {**terms, "contrast": l_con, "contrast_wins": jax.lax.stop_gradient(wins)}
+            if batch.views is not None and cfg.train.counterfactual_weight > 0:
+                l_cf = counterfactual_loss(params, cfg, batch.views)
+                loss = loss + cfg.train.counterfactual_weight * l_cf
+                terms = {**terms, "views": l_cf}
+            return loss, terms
 
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)

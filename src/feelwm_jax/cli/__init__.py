@@ -36,6 +36,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("encode",): ("encoders", "encode images into frozen-encoder patch tokens (.npy)"),
     ("fit-encoder",): ("eval", "train the patch_conv encoder on rendered views of other terrain seeds"),
     ("build-dataset",): ("data", "encode recorded MCAP episodes into a training dataset"),
+    ("build-views",): ("data", "render counterfactual endpoint views of a simulated dataset for training"),
     ("train",): ("train", "train a world model and write checkpoints"),
     ("config",): ("train", "print a preset's config and parameter count"),
     ("eval", "closed-loop"): ("eval", "closed-loop navigation on the sim routes with image goals"),

@@ -1,4 +1,4 @@
-"""``feelwm build-dataset``, ``feelwm import ros`` and ``feelwm import tartandrive``."""
+"""``feelwm build-dataset``, ``feelwm build-views``, ``feelwm import ros`` and ``feelwm import tartandrive``."""
 
 from __future__ import annotations
 
@@ -56,6 +56,36 @@ def _register_build_dataset(add) -> None:
                    "(roughness, angular_instability, slip, slope) exceeds --hazard-threshold as failures")
     b.add_argument("--hazard-threshold", type=float, default=None)
     b.set_defaults(func=cmd_build_dataset)
+
+
+def cmd_build_views(args) -> int:
+    from feelwm_jax.config import build_config
+    from feelwm_jax.data.counterfactual import build_counterfactual_views
+    from feelwm_jax.data.dataset import load_manifest, model_shape
+
+    try:
+        shape = model_shape(load_manifest(args.dataset))
+        model_cfg = build_config(args.preset, "full", data_shape=shape,
+                                 model_overrides=args.model or (), model_label="--model").model
+        summary = build_counterfactual_views(args.dataset, args.out, model_cfg, anchors=args.anchors,
+                                             candidates=args.candidates, seed=args.seed,
+                                             log=lambda m: print(m, flush=True))
+    except (DatasetError, FileNotFoundError, ValueError) as e:
+        raise UserError(str(e)) from e
+    print(json.dumps(summary))
+    return 0
+
+
+def _register_build_views(add) -> None:
+    v = add(('build-views',))
+    v.add_argument("dataset", help="dataset folder (feelwm build-dataset) of simulated episodes")
+    v.add_argument("--out", required=True, help="folder to write views.npz and summary.json into")
+    v.add_argument("--anchors", type=int, required=True, help="present frames drawn from the training split")
+    v.add_argument("--candidates", type=int, default=4, help="planner-prior action sequences per present frame")
+    v.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="the model preset (context frames)")
+    v.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE", help="ModelConfig overrides, as train's")
+    v.add_argument("--seed", type=int, default=0)
+    v.set_defaults(func=cmd_build_views)
 
 
 def cmd_import_ros(args) -> int:
@@ -188,5 +218,6 @@ def _register_collect(add) -> None:
 
 def register(add) -> None:
     _register_build_dataset(add)
+    _register_build_views(add)
     _register_import(add)
     _register_collect(add)

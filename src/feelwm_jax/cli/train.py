@@ -45,7 +45,10 @@ def cmd_train(args) -> int:
         raise UserError(str(err)) from err
     cfg = build_config(args)
     try:
-        source = open_source(cfg, args.dataset)
+        source = open_source(cfg, args.dataset, args.views, args.views_per_batch)
+    except (DatasetError, ValueError) as err:  # unreadable data, or views without their weight (or the reverse)
+        raise UserError(str(err)) from err
+    try:
         summary = train.run_training(
             cfg, source, args.out, steps=args.steps, resume=args.resume, init_from=args.init_from, mesh=mesh,
             log_every=args.log_every,
@@ -107,6 +110,10 @@ def register(add) -> None:
                         "new optimizer and schedule over --steps (the model config must match)")
     t.add_argument("--devices", type=int, default=None, help="data-parallel: " + parallel.DEVICES_HELP)
     t.add_argument("--distributed", action="store_true", help=parallel.DISTRIBUTED_HELP)
+    t.add_argument("--views", default=None, metavar="DIR",
+                   help="counterfactual endpoint views of --dataset (feelwm build-views), fitted with weight "
+                        "--train-config counterfactual_weight=W")
+    t.add_argument("--views-per-batch", type=int, default=8, help="counterfactual samples per step (with --views)")
     t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override ModelConfig fields of the preset, e.g. residual_tokens=false head_coupling=joint")
     t.add_argument("--train-config", nargs="*", default=[], metavar="FIELD=VALUE",

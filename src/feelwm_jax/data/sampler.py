@@ -136,9 +136,16 @@ class DatasetSource:
         rng = np.random.default_rng([self.seed, stream, step])
         split = "train" if stream == 0 else ("val" if self._splits["val"][0].size else "train")
         k, present, end = self.sample_indices(rng, split)
-        return self._assemble(k, present, end)
+        return self.assemble(k, present, end)
 
-    def _assemble(self, k, present, end) -> Batch:
+    def present_frames(self, split: str, pattern: int) -> tuple[np.ndarray, np.ndarray]:
+        """(present frames, their episode's end) that sampling pattern ``pattern`` (the dts, then the schedules)
+        can draw from ``split``."""
+        return self._splits[split][1][pattern]
+
+    def assemble(self, k, present, end) -> Batch:
+        """The batch of samples with sampling patterns ``k`` [B] at present frames ``present`` [B] (``end``: each
+        one's episode end)."""
         t = self.model_cfg.context_frames
         idx = present[:, None] + self.offsets[k]  # [B, T+H]
         exists = idx < end[:, None]

@@ -11,10 +11,23 @@ from feelwm_jax.data.sampler import DatasetSource
 from feelwm_jax.data.synthetic import SyntheticSource
 
 
-def open_source(cfg: Config, dataset: str | Path | None = None):
+def open_source(cfg: Config, dataset: str | Path | None = None, views: str | Path | None = None,
+                views_per_batch: int = 8):
     """The dataset source for ``dataset`` (DatasetError when it cannot be read or does not fit ``cfg``), or the
-    synthetic source when ``dataset`` is None."""
+    synthetic source when ``dataset`` is None. ``views``: a ``feelwm build-views`` folder of that dataset, whose
+    counterfactual views (``views_per_batch`` per step) the run fits with ``TrainConfig.counterfactual_weight``
+    (ValueError when one is given without the other)."""
+    if (views is None) != (cfg.train.counterfactual_weight == 0):
+        raise ValueError("counterfactual views and TrainConfig.counterfactual_weight go together: pass both "
+                         "--views and --train-config counterfactual_weight=W (> 0), or neither")
     if dataset is None:
+        if views is not None:
+            raise ValueError("counterfactual views need a --dataset (they are renders at its recorded poses)")
         return SyntheticSource(cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed)
-    return DatasetSource(dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
+    base = DatasetSource(dataset, cfg.model, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
                          dts=cfg.train.step_durations_s, schedules=cfg.train.step_schedules_s)
+    if views is None:
+        return base
+    from feelwm_jax.data.counterfactual import CounterfactualSource
+
+    return CounterfactualSource(base, views, views_per_batch)
