@@ -16,6 +16,8 @@ turning away (README: "The full model circles before hill's goal 2"). The terms:
 * ``contrast_pool``: neg_l1 to the goal minus neg_l1 to the pool's mean prediction (how much nearer the
   goal a candidate's view is than the average candidate's; a blurred view is near both);
 
+and per model the pool's spread (each view's distance to the state's mean view), predicted over true.
+
     python experiments/goal_terms.py --ranking runs/fid_hill_early3/ranking_hill-to-goal1.npz \
         --out runs/fid_hill_early3/goal_terms.json
 """
@@ -45,9 +47,26 @@ def score(term: str, pred: np.ndarray, goal: np.ndarray) -> np.ndarray:
     pred, goal = jnp.asarray(pred, jnp.float32), jnp.asarray(goal, jnp.float32)
     if term != "contrast_pool":
         return np.asarray(jax.vmap(lambda p, g: similarity.goal_score(p, g, term))(pred, goal))
-    p = similarity.layer_norm(pred)  # the neg_l1 term's normalisation, so the two distances are alike
     near_goal = np.asarray(jax.vmap(lambda q, g: similarity.goal_score(q, g, "neg_l1"))(pred, goal))
-    return near_goal + np.asarray(jnp.mean(jnp.abs(p - p.mean(1, keepdims=True)), axis=(-2, -1)))
+    return near_goal + distance_to_pool_mean(pred)
+
+
+def distance_to_pool_mean(tokens: np.ndarray) -> np.ndarray:
+    """Each candidate's distance (neg_l1's, on layer-normed tokens) to its state's mean view: [S, K, N, E] ->
+    [S, K]. Averaged over a pool, how far apart its views are."""
+    import jax.numpy as jnp
+
+    from feelwm_jax import similarity
+
+    p = similarity.layer_norm(jnp.asarray(tokens, jnp.float32))
+    return np.asarray(jnp.mean(jnp.abs(p - p.mean(1, keepdims=True)), axis=(-2, -1)))
+
+
+def pool_spread_ratio(pred: np.ndarray, true: np.ndarray) -> float:
+    """Mean over states of the predicted pool's spread over the true pool's (1: as far apart as the true
+    views; the predictions of a model that collapses its endpoints toward one view sit below 1)."""
+    return float(np.mean(distance_to_pool_mean(pred).mean(1) / np.maximum(distance_to_pool_mean(true).mean(1),
+                                                                             1e-9)))
 
 
 def judge(pred_score: np.ndarray, true_sim: np.ndarray, turn: np.ndarray, elite_fraction: float = 0.1) -> dict:
@@ -81,13 +100,14 @@ def goal_terms(arrays, terms=TERMS, elite_fraction: float = 0.1) -> dict:
         raise ValueError(f"the ranking arrays lack {missing}: rerun `feelwm eval fidelity` with --save-tokens")
     true_sim, turn, goal = (np.asarray(arrays[k], np.float64) for k in ("true_similarity", "turn", "goal_tokens"))
     out = {"states": int(len(true_sim)), "candidates": int(true_sim.shape[1]), "models": {}}
+    true_tok = np.asarray(arrays["true_tokens"], np.float32)
     for i, name in enumerate(np.asarray(arrays["names"]).tolist()):
         pred = np.asarray(arrays[f"tokens_{i}"], np.float32)
         out["models"][name] = {t: {**judge(s := score(t, pred, goal).astype(np.float64), true_sim, turn,
                                            elite_fraction),
                                    "z_bias_by_abs_turn": turn_bias(s, true_sim, turn)} for t in terms}
+        out.setdefault("pool_spread_ratio", {})[name] = pool_spread_ratio(pred, true_tok)
     # The same terms on the true views: how the truth itself is shaped (neg_l1 reproduces true_similarity).
-    true_tok = np.asarray(arrays["true_tokens"], np.float32)
     out["true_views"] = {t: judge(score(t, true_tok, goal).astype(np.float64), true_sim, turn, elite_fraction)
                          for t in terms}
     return out
@@ -113,6 +133,7 @@ def run_on_ranking(ranking, analyse, report, out=None) -> int:
 
 def _report(res: dict) -> None:
     for name, per in res["models"].items():
+        print(f"{name:28s} pool spread, predicted / true: {res['pool_spread_ratio'][name]:.3f}")
         for t, r in per.items():
             print(f"{name:28s} {t:14s} spearman {r['spearman']:.3f}  elite regret {r['elite_regret']:.4f}  "
                   f"|turn| elites {r['abs_turn_of_elites_rad']:.2f} (true {r['abs_turn_of_true_elites_rad']:.2f})  "

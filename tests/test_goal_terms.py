@@ -54,6 +54,9 @@ def test_a_blurring_model_over_scores_big_turns_and_the_judge_sees_it():
     assert bias["1.5-inf"] > 0.5 > bias["0-0.5"]
     # contrast to the pool's mean prediction discounts a view for being near the average one
     assert got["models"]["blurred"]["contrast_pool"]["elite_regret"] < blurred["elite_regret"]
+    # and the pool spread says the blurred model's views sit closer together than the true ones
+    assert got["pool_spread_ratio"]["faithful"] == pytest.approx(1.0)
+    assert got["pool_spread_ratio"]["blurred"] < 0.8
 
 
 def test_cli_refuses_arrays_without_tokens(tmp_path, capsys):
