@@ -11,10 +11,10 @@ import pytest
 
 from feelwm_jax import config, train
 from feelwm_jax.batch import check_batch
-from feelwm_jax.data.counterfactual import build_counterfactual_views, endpoint_renderer
 from feelwm_jax.data.dataset import DatasetError, load_manifest, model_shape
 from feelwm_jax.data.sampler import DatasetSource
 from feelwm_jax.data.sources import open_source
+from feelwm_jax.eval.counterfactual_views import build_counterfactual_views, endpoint_renderer
 from feelwm_jax.plan import PlannerConfig
 from feelwm_jax.sim import control as ctl
 from recorded import write_small_dataset

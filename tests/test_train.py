@@ -13,7 +13,7 @@ import pytest
 from feelwm_jax import config, train
 from feelwm_jax.checkpoint import list_checkpoints
 from feelwm_jax.eval.fidelity import synthetic_fidelity
-from feelwm_jax.plan import PlannerConfig
+from feelwm_jax.plan import PlannerConfig, planner_prior_actions
 
 
 @pytest.mark.parametrize("frac,want", [(0.0, 1.0), (0.25, 1.0), (0.5, 0.75), (0.75, 0.5), (1.0, 0.5)])
@@ -175,7 +175,7 @@ def test_planner_prior_actions_keep_the_context_and_durations_and_stay_in_the_ra
     batch = tiny_source.batch(0)
     t = tiny_source.model.context_frames
     planner = PlannerConfig()
-    other = train.planner_prior_actions(jax.random.key(0), batch.actions, t, planner)
+    other = planner_prior_actions(jax.random.key(0), batch.actions, t, planner)
     np.testing.assert_array_equal(other[:, :t - 1], batch.actions[:, :t - 1])
     np.testing.assert_array_equal(other[:, t - 1:, 3], batch.actions[:, t - 1:, 3])
     rates = other[:, t - 1:, :3] / other[:, t - 1:, 3:]

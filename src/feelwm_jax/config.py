@@ -186,6 +186,9 @@ class TrainConfig:
     # Counterfactual endpoint views (ours; 0 = off, the paper's objective; simulation only): a training source
     # with ``data.counterfactual`` views adds the visual loss between the model's autoregressive endpoint
     # under planner-prior actions and the rendered view at their kinematic endpoint, times this weight.
+    # Measured (README, "Counterfactual endpoint views"): weight 1, 3,000 steps from C7off: hill's goal ranking
+    # 0.47 -> 0.58 (image 2's states 0.19 -> 0.40) against the same steps without it; closed loop hill 35 % (the
+    # control 25 %), forest 30 % (C7off 55 %). Not the default.
     counterfactual_weight: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per

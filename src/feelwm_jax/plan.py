@@ -181,6 +181,20 @@ def sampling_noise(key, cfg: PlannerConfig) -> jax.Array:
     return jnp.einsum("hjc,ikjc->ikhc", jnp.asarray(filters, xi.dtype), xi)
 
 
+def planner_prior_actions(key, actions: jax.Array, context_frames: int,
+                          planner: PlannerConfig | None = None) -> jax.Array:
+    """``actions`` [B, T+H-1, 4] with the H future steps redrawn as the planner's first CEM iteration draws its
+    candidates (rates ~ N(prior_mean, prior_std), clipped to the rate limits, independent per step) and
+    applied over each step's own recorded duration; the context's past actions are kept."""
+    planner = planner or PlannerConfig()
+    future = actions[:, context_frames - 1:]
+    mean, std = jnp.asarray(planner.prior_mean), jnp.asarray(planner.prior_std)
+    rates = mean + std * jax.random.normal(key, future.shape[:-1] + (3,))
+    rates = jnp.clip(rates, jnp.asarray(planner.rate_low), jnp.asarray(planner.rate_high))
+    dt = future[..., 3:]
+    return jnp.concatenate([actions[:, :context_frames - 1], jnp.concatenate([rates * dt, dt], -1)], axis=1)
+
+
 def ar1_filter(cfg: PlannerConfig, tau: float | None = None) -> np.ndarray:
     """The AR(1) recursion of ``sampling_noise`` as a lower-triangular map [H, H] from independent draws:
     eps = A xi, A[h, j] = sqrt(1 - rho_j^2) prod_{j < k <= h} rho_k (rho_0 = 0: eps_0 = xi_0).

@@ -24,7 +24,7 @@ from feelwm_jax import checkpoint, model, parallel
 from feelwm_jax.batch import Batch, Views, check_batch
 from feelwm_jax.config import Config, TrainConfig
 from feelwm_jax.losses import action_contrast_loss, pos_weight_from_frequency, total_loss, visual_loss
-from feelwm_jax.plan import PlannerConfig
+from feelwm_jax.plan import planner_prior_actions
 from feelwm_jax.stats import roc_auc
 
 
@@ -118,20 +118,6 @@ def batched_forward(params, cfg: Config, batch: Batch, teacher_force: jax.Array,
     """vmap of ``model.forward_train`` over the batch; teacher_force [B] bool, keys [B] or None."""
     fwd = lambda tok, pro, act, tf, k: model.forward_train(params, cfg.model, tok, pro, act, tf, k)
     return jax.vmap(fwd)(batch.tokens, batch.proprio, batch.actions, teacher_force, keys)
-
-
-def planner_prior_actions(key, actions: jax.Array, context_frames: int,
-                          planner: PlannerConfig | None = None) -> jax.Array:
-    """``actions`` [B, T+H-1, 4] with the H future steps redrawn as the planner's first CEM iteration draws its
-    candidates (rates ~ N(prior_mean, prior_std), clipped to the rate limits, independent per step) and
-    applied over each step's own recorded duration; the context's past actions are kept."""
-    planner = planner or PlannerConfig()
-    future = actions[:, context_frames - 1:]
-    mean, std = jnp.asarray(planner.prior_mean), jnp.asarray(planner.prior_std)
-    rates = mean + std * jax.random.normal(key, future.shape[:-1] + (3,))
-    rates = jnp.clip(rates, jnp.asarray(planner.rate_low), jnp.asarray(planner.rate_high))
-    dt = future[..., 3:]
-    return jnp.concatenate([actions[:, :context_frames - 1], jnp.concatenate([rates * dt, dt], -1)], axis=1)
 
 
 def counterfactual_loss(params, cfg: Config, views: Views) -> jax.Array:

@@ -60,8 +60,8 @@ def _register_build_dataset(add) -> None:
 
 def cmd_build_views(args) -> int:
     from feelwm_jax.config import build_config
-    from feelwm_jax.data.counterfactual import build_counterfactual_views
     from feelwm_jax.data.dataset import load_manifest, model_shape
+    from feelwm_jax.eval.counterfactual_views import build_counterfactual_views
 
     try:
         shape = model_shape(load_manifest(args.dataset))
