@@ -144,7 +144,9 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_
     def train_step(state: TrainState, batch: Batch, pos_weight) -> tuple[TrainState, dict]:
         check_batch(batch, cfg.model)
         b = batch.tokens.shape[0]
-        k_tf, k_drop, k_other = jax.random.split(jax.random.fold_in(base_key, state.step), 3)
+        step_key = jax.random.fold_in(base_key, state.step)
+        k_tf, k_drop = jax.random.split(step_key)  # as before the contrast existed: default runs draw the same
+        k_other = jax.random.fold_in(step_key, 2)
         tf_prob = teacher_forcing_prob(state.step, total_steps, cfg.train)
         # ONE teacher-forcing decision per sample, for its whole multi-step rollout.
         teacher_force = jax.random.bernoulli(k_tf, tf_prob, (b,))
