@@ -99,7 +99,8 @@ def train_checks() -> dict:
     out["eval_loss"] = [float(e1["loss"]), float(e4["loss"])]
     out["eval_outputs_max_diff"] = max_diff(o1, o4)
     try:
-        four(s4, source.batch(0)._replace(**{k: v[:6] for k, v in source.batch(0)._asdict().items()}), pw)
+        four(s4, source.batch(0)._replace(**{k: v[:6] for k, v in source.batch(0)._asdict().items()
+                                             if v is not None}), pw)
         out["indivisible_error"] = None
     except ValueError as err:
         out["indivisible_error"] = str(err)
