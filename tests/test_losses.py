@@ -11,7 +11,7 @@ import pytest
 from feelwm_jax import config, losses
 from feelwm_jax.batch import Batch
 from feelwm_jax.model import StepOutput
-from feelwm_jax.similarity import goal_score
+from feelwm_jax.similarity import goal_distance, goal_score
 
 
 def test_visual_loss_hand_computed():
@@ -145,10 +145,16 @@ def test_total_loss_combines_terms_with_paper_weights():
     assert set(terms_v) == {"vis"} and float(loss_v) == float(terms["vis"])
 
 
-def test_goal_distance_is_the_planners_neg_l1_term():
-    pred = jax.random.normal(jax.random.key(0), (5, 6, 8))
-    goal = jax.random.normal(jax.random.key(1), (6, 8))
-    np.testing.assert_allclose(losses.goal_distance(pred, goal[None]), -goal_score(pred, goal, "neg_l1"), rtol=1e-6)
+def test_goal_distance_is_the_planners_neg_l1_term_by_hand():
+    pred = np.asarray(jax.random.normal(jax.random.key(0), (5, 6, 8)))
+    goal = np.asarray(jax.random.normal(jax.random.key(1), (6, 8)))
+
+    def ln(x):
+        return (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
+
+    by_hand = np.abs(ln(pred) - ln(goal)[None]).mean(axis=(1, 2))
+    np.testing.assert_allclose(goal_distance(jnp.asarray(pred), jnp.asarray(goal)[None]), by_hand, rtol=1e-5)
+    np.testing.assert_allclose(-goal_score(jnp.asarray(pred), jnp.asarray(goal), "neg_l1"), by_hand, rtol=1e-5)
 
 
 def test_action_contrast_rewards_the_rollout_that_matches_the_recorded_future():
@@ -160,7 +166,7 @@ def test_action_contrast_rewards_the_rollout_that_matches_the_recorded_future():
     assert float(wins_right) == 1.0 and float(wins_wrong) == 0.0
     assert float(right) < 1e-6  # far past the margin: nothing left to learn
     # Wrong way round: the smooth hinge is the distance gap itself (plus at most temperature * log 2).
-    gap = jnp.mean(losses.goal_distance(other, target))
+    gap = jnp.mean(goal_distance(other, target))
     assert abs(float(wrong) - float(gap)) < 0.01 * np.log(2) + 1e-6
     # Masked steps do not count: only the first sample's first step, and there the recorded actions lose.
     mixed = jnp.concatenate([other[:1], target[1:]])

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from feelwm_jax.batch import Batch
 from feelwm_jax.config import ModelConfig, TrainConfig
 from feelwm_jax.model import StepOutput
-from feelwm_jax.similarity import layer_norm
+from feelwm_jax.similarity import goal_distance
 
 _EPS = 1e-8
 
@@ -71,12 +71,6 @@ def physical_mask(batch: Batch, cfg: ModelConfig, physical_horizon_s: float) -> 
     """Steps that are real and lie within H_p of the present: the shared physical-loss mask [B, H]."""
     within = step_times(batch.actions, cfg.context_frames) <= physical_horizon_s + 1e-6
     return batch.valid * within.astype(batch.valid.dtype)
-
-
-def goal_distance(pred: jax.Array, target: jax.Array) -> jax.Array:
-    """The planner's neg_l1 goal term as a distance: mean |LN(pred) - LN(target)| over patches and channels.
-    pred/target [..., N, E] -> [...]."""
-    return jnp.mean(jnp.abs(layer_norm(pred) - layer_norm(target)), axis=(-2, -1))
 
 
 def action_contrast_loss(pred_true: jax.Array, pred_other: jax.Array, target: jax.Array, mask: jax.Array,

@@ -29,13 +29,19 @@ def layer_norm(x: jax.Array) -> jax.Array:
     return (x - mu) / jnp.sqrt(jnp.var(x, axis=-1, keepdims=True) + 1e-6)
 
 
+def goal_distance(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """The neg_l1 goal term as a distance: mean |LN(pred) - LN(target)| over patches and channels.
+    pred/target [..., N, E] (broadcasting) -> [...]."""
+    return jnp.mean(jnp.abs(layer_norm(pred) - layer_norm(target)), axis=(-2, -1))
+
+
 def goal_score(final_tokens: jax.Array, goal_tokens: jax.Array, objective: str = "cosine") -> jax.Array:
     """s_goal per candidate (higher is closer): final_tokens [K, N, E], goal_tokens [N, E] -> [K]."""
     if objective == "cosine":
         return goal_similarity(final_tokens, goal_tokens)
-    diff = layer_norm(final_tokens) - layer_norm(goal_tokens)[None]
     if objective == "neg_l1":
-        return -jnp.mean(jnp.abs(diff), axis=(-2, -1))
+        return -goal_distance(final_tokens, goal_tokens[None])
+    diff = layer_norm(final_tokens) - layer_norm(goal_tokens)[None]
     if objective == "neg_l2":
         return -jnp.mean(diff * diff, axis=(-2, -1))
     raise ValueError(f"goal objective must be one of {GOAL_OBJECTIVES}, got {objective!r}")

@@ -18,6 +18,8 @@ import numpy as np
 from feelwm_jax.config import PLANNER_STEP_DURATIONS_S, ModelConfig
 from feelwm_jax.data.counterfactual import FORMAT
 from feelwm_jax.data.dataset import DatasetError, load_manifest
+from feelwm_jax.data.sampler import DatasetSource
+from feelwm_jax.similarity import goal_distance
 
 
 def _env_for(manifest: dict, worlds: int):
@@ -25,13 +27,6 @@ def _env_for(manifest: dict, worlds: int):
 
     robot = manifest.get("robot", "husky")
     return RoughTerrainEnv(EnvConfig(robot=robot), num_worlds=worlds)
-
-
-def _schedule_source(ds, model_cfg: ModelConfig, schedule, seed: int):
-    from feelwm_jax.data.sampler import DatasetSource
-
-    src = DatasetSource(ds, model_cfg, batch_size=1, seed=seed, dts=(), schedules=(tuple(schedule),), prefetch=0)
-    return src
 
 
 def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int, candidates: int, seed: int = 0,
@@ -47,7 +42,7 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
     ds, out = Path(ds), Path(out)
     manifest = load_manifest(ds)
     t0 = time.perf_counter()
-    src = _schedule_source(ds, model_cfg, schedule, seed)
+    src = DatasetSource(ds, model_cfg, batch_size=1, seed=seed, dts=(), schedules=(tuple(schedule),), prefetch=0)
     pool, ends = src.present_frames("train", 0)
     full = pool + src.offsets[0, -1] < ends  # the recorded future spans the whole horizon (candidate 0)
     pool, ends = pool[full], ends[full]
@@ -77,7 +72,7 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
     np.savez(tmp, present=present, end=end, actions=actions.astype(np.float32),
              end_tokens=end_tokens.astype(np.float16))
     tmp.replace(out / "views.npz")
-    summary = {"format": FORMAT, "dataset": str(ds), "dataset_created": manifest.get("created"),
+    summary = {"format": FORMAT, "dataset": str(ds.resolve()), "dataset_created": manifest.get("created"),
                "anchors": anchors, "candidates": candidates, "seed": seed, "schedule": list(schedule),
                "context_frames": t, "render_check": check, "wall_s": round(time.perf_counter() - t0, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -112,7 +107,6 @@ def endpoint_renderer(ds, manifest: dict, batch: int = 256, log=None):
 def render_check(src, present, end, poses, tokens_at, n: int = 256) -> dict:
     """Goal distance (neg_l1's) between the recorded frame and a render at its recorded pose, against the
     distance between recorded frames 1 s apart, on up to ``n`` of the anchors."""
-    from feelwm_jax.losses import goal_distance
 
     sel = np.arange(min(n, len(present)))
     recorded = np.asarray(src.arrays["tokens"][present[sel]], np.float32)
