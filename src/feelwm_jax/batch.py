@@ -25,6 +25,11 @@ class Views(NamedTuple):
     proprio: jax.Array  # [C, T+H, W, C] standardized proprio windows (likewise)
     actions: jax.Array  # [C, T+H-1, 4] the recorded past actions, then the candidate's H future actions
     end_tokens: jax.Array  # [C, N, E] the encoded view at the candidate's kinematic endpoint
+    # With a risk pool (``feelwm build-views --risk-candidates``), else None: per future step, whether the
+    # candidate's kinematic path has met an obstacle within the label interval (``sim.obstacles``), and which
+    # samples carry a rendered view (risk-only samples have zero end_tokens, excluded from the visual loss).
+    labels: jax.Array | None = None  # [C, H]
+    has_view: jax.Array | None = None  # [C]
 
 
 class Batch(NamedTuple):
@@ -70,8 +75,11 @@ def check_batch(batch: Batch, cfg: ModelConfig) -> None:
         c = batch.views.tokens.shape[0]
         want_views = {**{k: (c,) + v[1:] for k, v in want.items() if k in ("tokens", "proprio", "actions")},
                       "end_tokens": (c, cfg.num_tokens, cfg.token_dim)}
+        if batch.views.labels is not None:
+            want_views.update(labels=(c, cfg.horizon), has_view=(c,))
         for name, shape in want_views.items():
-            if tuple(getattr(batch.views, name).shape) != shape:
-                errors.append(f"views.{name}: expected shape {shape}, got {tuple(getattr(batch.views, name).shape)}")
+            got = getattr(batch.views, name)
+            if got is None or tuple(got.shape) != shape:
+                errors.append(f"views.{name}: expected shape {shape}, got {None if got is None else tuple(got.shape)}")
     if errors:
         raise ValueError("bad batch for this model config:\n  " + "\n  ".join(errors))

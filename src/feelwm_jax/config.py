@@ -190,6 +190,11 @@ class TrainConfig:
     # 0.47 -> 0.58 (image 2's states 0.19 -> 0.40) against the same steps without it; closed loop hill 35 % (the
     # control 25 %), forest 30 % (C7off 55 %). Not the default.
     counterfactual_weight: float = 0.0
+    # With a risk pool in the views (``feelwm build-views --risk-candidates``): the failure head's BCE on the
+    # views' collision labels (``sim.obstacles``: the candidate's kinematic path meets a rock, trunk or log),
+    # times this weight, on top of the recorded failures. Risk-only samples are drawn half from candidates that
+    # hit, half from the others (``--risk-views-per-batch``), so the BCE is unweighted. 0 = off.
+    counterfactual_risk_weight: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
     # sample): the planner's, so the model also trains on the mixed-duration windows it is asked to roll out.
@@ -211,8 +216,9 @@ class TrainConfig:
             raise ValueError(f"step durations must be positive, got {self.step_durations_s} {self.step_schedules_s}")
         if self.risk_horizon_s < 0:
             raise ValueError(f"risk_horizon_s must be >= 0 (0: physical_horizon_s), got {self.risk_horizon_s}")
-        if self.counterfactual_weight < 0:
-            raise ValueError(f"counterfactual_weight must be >= 0, got {self.counterfactual_weight}")
+        if self.counterfactual_weight < 0 or self.counterfactual_risk_weight < 0:
+            raise ValueError("counterfactual_weight and counterfactual_risk_weight must be >= 0, got "
+                             f"{self.counterfactual_weight}, {self.counterfactual_risk_weight}")
         if self.action_contrast_weight < 0 or self.action_contrast_temperature <= 0:
             raise ValueError("action_contrast_weight must be >= 0 and action_contrast_temperature > 0, got "
                              f"{self.action_contrast_weight}, {self.action_contrast_temperature}")

@@ -23,7 +23,7 @@ from jax.sharding import Mesh
 from feelwm_jax import checkpoint, model, parallel
 from feelwm_jax.batch import Batch, Views, check_batch
 from feelwm_jax.config import Config, TrainConfig
-from feelwm_jax.losses import action_contrast_loss, pos_weight_from_frequency, total_loss, visual_loss
+from feelwm_jax.losses import action_contrast_loss, failure_loss, pos_weight_from_frequency, total_loss, visual_loss
 from feelwm_jax.plan import planner_prior_actions
 from feelwm_jax.stats import roc_auc
 
@@ -120,13 +120,19 @@ def batched_forward(params, cfg: Config, batch: Batch, teacher_force: jax.Array,
     return jax.vmap(fwd)(batch.tokens, batch.proprio, batch.actions, teacher_force, keys)
 
 
-def counterfactual_loss(params, cfg: Config, views: Views) -> jax.Array:
-    """The visual loss between the autoregressive endpoint under the views' actions (no teacher forcing: only
-    the context is recorded, no dropout: the planner's rollout) and the rendered endpoint views."""
+def counterfactual_loss(params, cfg: Config, views: Views) -> tuple[jax.Array, jax.Array | None]:
+    """(visual, risk) losses of the counterfactual samples, rolled out as the planner rolls out (no teacher
+    forcing: only the context is recorded; no dropout). Visual: the autoregressive endpoint against the rendered
+    endpoint view, on the samples that have one. Risk (None without labels or a failure head, or at weight 0):
+    the failure head's unweighted BCE on the collision labels of every step (the planner averages all H)."""
     c = views.tokens.shape[0]
     out = batched_forward(params, cfg, Batch(views.tokens, views.proprio, views.actions, None, None, None),
                           jnp.zeros((c,), bool), None)
-    return visual_loss(out.tokens[:, -1:], views.end_tokens[:, None], jnp.ones((c, 1)), cfg.train.cosine_weight)
+    has_view = jnp.ones((c,)) if views.has_view is None else views.has_view
+    l_vis = visual_loss(out.tokens[:, -1:], views.end_tokens[:, None], has_view[:, None], cfg.train.cosine_weight)
+    if views.labels is None or out.risk_logit is None or cfg.train.counterfactual_risk_weight == 0:
+        return l_vis, None
+    return l_vis, failure_loss(out.risk_logit, views.labels, jnp.ones_like(views.labels), 1.0)
 
 
 def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_steps: int,
@@ -167,8 +173,11 @@ def make_train_step(cfg: Config, optimizer: optax.GradientTransformation, total_
                 loss = loss + contrast * l_con
                 terms = {**terms, "contrast": l_con, "contrast_wins": jax.lax.stop_gradient(wins)}
             if batch.views is not None and cfg.train.counterfactual_weight > 0:
-                l_cf = counterfactual_loss(params, cfg, batch.views)
+                l_cf, l_cf_risk = counterfactual_loss(params, cfg, batch.views)
                 loss = loss + cfg.train.counterfactual_weight * l_cf
+                if l_cf_risk is not None:
+                    loss = loss + cfg.train.counterfactual_risk_weight * l_cf_risk
+                    terms = {**terms, "views_risk": l_cf_risk}
                 terms = {**terms, "views": l_cf}
             return loss, terms
 

@@ -68,7 +68,8 @@ def cmd_build_views(args) -> int:
         model_cfg = build_config(args.preset, "full", data_shape=shape,
                                  model_overrides=args.model or (), model_label="--model").model
         summary = build_counterfactual_views(args.dataset, args.out, model_cfg, anchors=args.anchors,
-                                             candidates=args.candidates, seed=args.seed,
+                                             candidates=args.candidates, risk_candidates=args.risk_candidates,
+                                             seed=args.seed,
                                              log=lambda m: print(m, flush=True))
     except (DatasetError, FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
@@ -82,6 +83,9 @@ def _register_build_views(add) -> None:
     v.add_argument("--out", required=True, help="folder to write views.npz and summary.json into")
     v.add_argument("--anchors", type=int, required=True, help="present frames drawn from the training split")
     v.add_argument("--candidates", type=int, default=4, help="planner-prior action sequences per present frame")
+    v.add_argument("--risk-candidates", type=int, default=0,
+                   help="further planner-prior sequences per frame, not rendered: with the rendered ones they form "
+                        "the risk pool, each labelled by whether its kinematic path meets an obstacle (Husky)")
     v.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="the model preset (context frames)")
     v.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE", help="ModelConfig overrides, as train's")
     v.add_argument("--seed", type=int, default=0)

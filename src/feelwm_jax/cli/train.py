@@ -45,7 +45,7 @@ def cmd_train(args) -> int:
         raise UserError(str(err)) from err
     cfg = build_config(args)
     try:
-        source = open_source(cfg, args.dataset, args.views, args.views_per_batch)
+        source = open_source(cfg, args.dataset, args.views, args.views_per_batch, args.risk_views_per_batch)
     except (DatasetError, ValueError) as err:  # unreadable data, or views without their weight (or the reverse)
         raise UserError(str(err)) from err
     try:
@@ -114,6 +114,9 @@ def register(add) -> None:
                    help="counterfactual endpoint views of --dataset (feelwm build-views), fitted with weight "
                         "--train-config counterfactual_weight=W")
     t.add_argument("--views-per-batch", type=int, default=8, help="counterfactual samples per step (with --views)")
+    t.add_argument("--risk-views-per-batch", type=int, default=0,
+                   help="risk-only samples per step from the views' risk pool (build-views --risk-candidates), "
+                        "fitted with --train-config counterfactual_risk_weight=W; half of them hit an obstacle")
     t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override ModelConfig fields of the preset, e.g. residual_tokens=false head_coupling=joint")
     t.add_argument("--train-config", nargs="*", default=[], metavar="FIELD=VALUE",

@@ -12,7 +12,7 @@ from feelwm_jax.data.synthetic import SyntheticSource
 
 
 def open_source(cfg: Config, dataset: str | Path | None = None, views: str | Path | None = None,
-                views_per_batch: int = 8):
+                views_per_batch: int = 8, risk_views_per_batch: int = 0):
     """The dataset source for ``dataset`` (DatasetError when it cannot be read or does not fit ``cfg``), or the
     synthetic source when ``dataset`` is None. ``views``: a ``feelwm build-views`` folder of that dataset, whose
     counterfactual views (``views_per_batch`` per step) the run fits with ``TrainConfig.counterfactual_weight``
@@ -20,6 +20,11 @@ def open_source(cfg: Config, dataset: str | Path | None = None, views: str | Pat
     if (views is None) != (cfg.train.counterfactual_weight == 0):
         raise ValueError("counterfactual views and TrainConfig.counterfactual_weight go together: pass both "
                          "--views and --train-config counterfactual_weight=W (> 0), or neither")
+    if (risk_views_per_batch > 0) != (cfg.train.counterfactual_risk_weight > 0):
+        raise ValueError("risk views and TrainConfig.counterfactual_risk_weight go together: pass both "
+                         "--risk-views-per-batch N and --train-config counterfactual_risk_weight=W (> 0), or neither")
+    if risk_views_per_batch and not cfg.model.physical_heads:
+        raise ValueError("risk views train the failure head; this variant has none")
     if dataset is None:
         if views is not None:
             raise ValueError("counterfactual views need a --dataset (they are renders at its recorded poses)")
@@ -30,4 +35,4 @@ def open_source(cfg: Config, dataset: str | Path | None = None, views: str | Pat
         return base
     from feelwm_jax.data.counterfactual import CounterfactualSource
 
-    return CounterfactualSource(base, views, views_per_batch)
+    return CounterfactualSource(base, views, views_per_batch, risk_views_per_batch)

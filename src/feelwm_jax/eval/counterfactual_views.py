@@ -29,16 +29,20 @@ def _env_for(manifest: dict, worlds: int):
     return RoughTerrainEnv(EnvConfig(robot=robot), num_worlds=worlds)
 
 
-def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int, candidates: int, seed: int = 0,
-                               schedule=PLANNER_STEP_DURATIONS_S, batch: int = 256, log=print) -> dict:
+def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int, candidates: int,
+                               risk_candidates: int = 0, seed: int = 0, schedule=PLANNER_STEP_DURATIONS_S,
+                               batch: int = 256, log=print) -> dict:
     """Write ``out`` (a folder: ``views.npz`` + ``summary.json``) with ``anchors`` present frames of ``ds``'s
     training split whose recorded future spans the schedule, ``candidates`` action sequences each (the recorded
-    one, then planner-prior draws) and their rendered endpoint tokens."""
+    one, then planner-prior draws) and their rendered endpoint tokens. ``risk_candidates`` > 0 adds the risk
+    pool: the rendered candidates and that many more prior draws, each with per-step collision labels
+    (``sim.obstacles``)."""
     from feelwm_jax.plan import planner_prior_actions
     from feelwm_jax.sim import control as ctl
 
-    if anchors < 1 or candidates < 1:
-        raise ValueError(f"need anchors >= 1 and candidates >= 1, got {anchors}, {candidates}")
+    if anchors < 1 or candidates < 1 or risk_candidates < 0:
+        raise ValueError(f"need anchors >= 1, candidates >= 1 and risk_candidates >= 0, got {anchors}, "
+                         f"{candidates}, {risk_candidates}")
     ds, out = Path(ds), Path(out)
     manifest = load_manifest(ds)
     t0 = time.perf_counter()
@@ -67,16 +71,44 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
                                   log=lambda m: log(f"{m} ({time.perf_counter() - t0:.0f} s)"))
     end_tokens = tokens_at(ends_xy.reshape(-1, 3)).reshape(anchors, candidates, *src.arrays["tokens"].shape[1:])
     check = render_check(src, present, end, poses, tokens_at)
+    risk, risk_summary = {}, {}
+    if risk_candidates:
+        extra = np.array(planner_prior_actions(jax.random.fold_in(jax.random.key(seed), 1),
+                                               jnp.asarray(np.repeat(recorded.actions[:, None], risk_candidates, 1)
+                                                           .reshape(anchors * risk_candidates, -1, 4)), t))
+        pool = np.concatenate([actions, extra[:, t - 1:].reshape(anchors, risk_candidates, -1, 4)], 1)
+        labels, risk_summary = label_risk_pool(_env_for(manifest, 1), poses, pool, recorded, t,
+                                               float(manifest.get("label_interval_s", 1.0)))
+        risk = {"risk_actions": pool.astype(np.float32), "risk_labels": labels.astype(np.uint8)}
+        log(f"risk pool: {pool.shape[1]} candidates per anchor, {risk_summary['candidates_hit']:.3f} hit "
+            f"({time.perf_counter() - t0:.0f} s)")
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "views.tmp.npz"
     np.savez(tmp, present=present, end=end, actions=actions.astype(np.float32),
-             end_tokens=end_tokens.astype(np.float16))
+             end_tokens=end_tokens.astype(np.float16), **risk)
     tmp.replace(out / "views.npz")
     summary = {"format": FORMAT, "dataset": str(ds.resolve()), "dataset_created": manifest.get("created"),
                "anchors": anchors, "candidates": candidates, "seed": seed, "schedule": list(schedule),
-               "context_frames": t, "render_check": check, "wall_s": round(time.perf_counter() - t0, 1)}
+               "context_frames": t, "render_check": check, "risk_candidates": risk_candidates,
+               "risk_pool": risk_summary, "wall_s": round(time.perf_counter() - t0, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def label_risk_pool(env, poses, pool, recorded, t: int, interval: float) -> tuple[np.ndarray, dict]:
+    """Collision labels [M, K, H] of the pool's candidates (``sim.obstacles.ChassisContact`` along each
+    kinematic path) and a summary: hit rates, and the recorded candidate's labels against the dataset's
+    recorded failure labels on its valid steps (the static test counts a rock the wheels would climb)."""
+    from feelwm_jax.sim.obstacles import ChassisContact, collision_labels
+
+    labels, first = collision_labels(ChassisContact(env).hits, poses.astype(np.float64), pool.astype(np.float64),
+                                     interval)
+    valid = np.asarray(recorded.valid) > 0.5
+    geo_hit = (labels[:, 0] & valid).any(1)
+    data_hit = ((np.asarray(recorded.labels) > 0.5) & valid).any(1)
+    return labels, {"candidates_hit": float(np.isfinite(first).mean()), "steps_unsafe": float(labels.mean()),
+                    "recorded_geometry_hit": int(geo_hit.sum()), "recorded_failure_ahead": int(data_hit.sum()),
+                    "recorded_both": int((geo_hit & data_hit).sum())}
 
 
 def endpoint_renderer(ds, manifest: dict, batch: int = 256, log=None):
