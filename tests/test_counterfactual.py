@@ -106,7 +106,7 @@ def test_the_risk_pool_holds_the_rendered_candidates_and_more_prior_draws_with_s
     assert np.all(np.diff(z["risk_labels"].astype(int), axis=-1) >= 0)
     pool = summary["risk_pool"]
     assert pool["steps_unsafe"] == pytest.approx(z["risk_labels"].mean())
-    assert 0 <= pool["recorded_both"] <= min(pool["recorded_geometry_hit"], pool["recorded_failure_ahead"])
+    assert 0 <= pool["recorded_both"] <= min(pool["recorded_hazard_hit"], pool["recorded_failure_ahead"])
 
 
 def test_risk_views_are_drawn_half_from_hits_and_train_the_failure_head(built, tmp_path):
@@ -130,7 +130,7 @@ def test_risk_views_are_drawn_half_from_hits_and_train_the_failure_head(built, t
     assert np.all(v.end_tokens[2:] == 0)
     np.testing.assert_array_equal(v.labels[2:].any(-1), [True, True, False, False])
     t = cfg.model.context_frames
-    for future, lab in zip(v.actions[2:, t - 1:], v.labels[2:]):
+    for future, lab in zip(v.actions[2:, t - 1:], v.labels[2:], strict=True):
         match = np.abs(z["risk_actions"].reshape(-1, 8, 4) - future).max(axis=(1, 2)) < 1e-6
         np.testing.assert_array_equal(z["risk_labels"].reshape(-1, 8)[np.argmax(match)], lab)
     optimizer = train.make_optimizer(cfg.train, 10)

@@ -1,6 +1,6 @@
-"""Collision labels from geometry (sim.obstacles): kinematic paths that end where compose_pose_changes puts
-them, the chassis meeting a rock of the offroad world where MuJoCo says it does, and labels that turn unsafe
-one interval before a straight drive reaches the rock."""
+"""Hazard labels from the static world (sim.obstacles): kinematic paths that end where compose_pose_changes
+puts them, the chassis meeting a rock of the offroad world where MuJoCo says it does, a steep slope flagged and
+flat ground not, and labels that turn unsafe one interval before a straight drive reaches the rock."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -13,13 +13,13 @@ from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
 
 
 @pytest.fixture(scope="module")
-def contact():
-    return ob.ChassisContact(RoughTerrainEnv(EnvConfig(robot="husky"), num_worlds=1), batch=64)
+def hazards():
+    return ob.StaticHazards(RoughTerrainEnv(EnvConfig(robot="husky"), num_worlds=1), batch=64)
 
 
-def _clear_rock(contact):
+def _clear_rock(hazards):
     """The widest disc with no other disc within 4 m west of it (so a drive from there meets this one first)."""
-    d = contact.discs
+    d = hazards.discs
     for i in np.argsort(-d[:, 2]):
         x, y, _ = d[i]
         west = (d[:, 0] < x - 0.5) & (d[:, 0] > x - 4.5) & (np.abs(d[:, 1] - y) < 1.5)
@@ -43,25 +43,25 @@ def test_kinematic_path_ends_each_step_where_compose_pose_changes_does():
     assert np.all(np.diff(times, axis=-1) > 0)
 
 
-def test_the_chassis_meets_a_rock_at_its_centre_and_nothing_in_the_open(contact):
-    x, y, _ = _clear_rock(contact)
+def test_the_chassis_meets_a_rock_at_its_centre_and_nothing_in_the_open(hazards):
+    x, y, _ = _clear_rock(hazards)
     far = np.array([x - 3.0, y, 0.0])
-    assert contact.hits(np.array([[x, y, 0.0], [x, y, 1.2]])).all()
-    assert not contact.hits(far[None]).any()
+    assert hazards.contact(np.array([[x, y, 0.0], [x, y, 1.2]])).all()
+    assert not hazards.contact(far[None]).any()
     # The discs are only the prefilter: outside them MuJoCo is never asked, inside it decides.
-    assert not ob.contacts(contact.discs, far[None], contact.footprint).any()
+    assert not ob.contacts(hazards.discs, far[None], hazards.footprint).any()
 
 
-def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_rock(contact):
-    x, y, r = _clear_rock(contact)
+def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_rock(hazards):
+    x, y, r = _clear_rock(hazards)
     speed, start = 1.0, 3.0
     dts = np.asarray(PLANNER_STEP_DURATIONS_S)
     drive = np.stack([speed * dts, 0 * dts, 0 * dts, dts], -1)[None]  # [1, 8, 4] straight east
-    labels, first = ob.collision_labels(contact.hits, np.array([x - start, y, 0.0]), drive, interval=1.0)
+    labels, first = ob.hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), drive, interval=1.0)
     assert labels.shape == (1, 8) and np.isfinite(first[0])
     # The chassis front (0.40 m ahead of the origin) meets the disc's edge: within a substep and the rock's
     # real shape of the disc estimate.
-    expect = (start - contact.footprint.half_length - (r - 0.05)) / speed
+    expect = (start - hazards.footprint.half_length - (r - 0.05)) / speed
     assert abs(first[0] - expect) < 0.35
     step_end = np.cumsum(dts)
     np.testing.assert_array_equal(labels[0], step_end + 1.0 >= first[0] - 1e-6)
@@ -69,8 +69,24 @@ def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_roc
     # Driving away from it never meets it.
     away = drive.copy()
     away[..., 0] *= -1
-    labels_away, first_away = ob.collision_labels(contact.hits, np.array([x - start, y, 0.0]), away)
+    labels_away, first_away = ob.hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), away)
     assert not labels_away.any() and np.isinf(first_away[0])
+
+
+def test_steep_ground_is_flagged_and_flat_ground_is_not(hazards):
+    terrain = hazards.terrain
+    ys, xs = np.nonzero(terrain.slope_deg > 40.0)
+    flat_ys, flat_xs = np.nonzero(terrain.slope_deg < 3.0)
+    if not len(ys):
+        pytest.skip("no slope above 40 deg in this world")
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(ys), size=min(40, len(ys)), replace=False)
+    flat = rng.choice(len(flat_ys), size=40, replace=False)
+    to_pose = lambda iy, ix: np.stack([terrain.origin[0] + ix * terrain.resolution,
+                                       terrain.origin[1] + iy * terrain.resolution, rng.uniform(-3, 3, len(ix))], -1)
+    steep = hazards.steep(to_pose(ys[pick], xs[pick]))
+    assert steep.mean() > 0.5
+    assert not hazards.steep(to_pose(flat_ys[flat], flat_xs[flat])).any()
 
 
 def test_robots_without_a_footprint_are_refused():

@@ -96,18 +96,24 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
 
 
 def label_risk_pool(env, poses, pool, recorded, t: int, interval: float) -> tuple[np.ndarray, dict]:
-    """Collision labels [M, K, H] of the pool's candidates (``sim.obstacles.ChassisContact`` along each
-    kinematic path) and a summary: hit rates, and the recorded candidate's labels against the dataset's
-    recorded failure labels on its valid steps (the static test counts a rock the wheels would climb)."""
-    from feelwm_jax.sim.obstacles import ChassisContact, collision_labels
+    """Hazard labels [M, K, H] of the pool's candidates (``sim.obstacles.StaticHazards`` along each kinematic
+    path: an obstacle contact or a steep resting tilt) and a summary: hit rates (each kind alone, too), and the
+    recorded candidate's labels against the dataset's recorded failure labels on its valid steps (the static
+    test counts a rock the wheels would climb, a slope driven slowly)."""
+    from feelwm_jax.sim.obstacles import StaticHazards, kinematic_path, labels_from_path
 
-    labels, first = collision_labels(ChassisContact(env).hits, poses.astype(np.float64), pool.astype(np.float64),
-                                     interval)
+    hazards = StaticHazards(env)
+    pool = pool.astype(np.float64)
+    path, times = kinematic_path(np.broadcast_to(poses.astype(np.float64)[:, None], (*pool.shape[:2], 3)), pool, 4)
+    contact, steep = hazards.contact(path), hazards.steep(path)
+    labels, first = labels_from_path(contact | steep, times, pool, interval)
     valid = np.asarray(recorded.valid) > 0.5
     geo_hit = (labels[:, 0] & valid).any(1)
     data_hit = ((np.asarray(recorded.labels) > 0.5) & valid).any(1)
     return labels, {"candidates_hit": float(np.isfinite(first).mean()), "steps_unsafe": float(labels.mean()),
-                    "recorded_geometry_hit": int(geo_hit.sum()), "recorded_failure_ahead": int(data_hit.sum()),
+                    "candidates_contact": float(contact.any(-1).mean()),
+                    "candidates_steep": float(steep.any(-1).mean()),
+                    "recorded_hazard_hit": int(geo_hit.sum()), "recorded_failure_ahead": int(data_hit.sum()),
                     "recorded_both": int((geo_hit & data_hit).sum())}
 
 

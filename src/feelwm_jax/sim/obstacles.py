@@ -1,10 +1,12 @@
-"""Where a kinematic path meets the world's obstacles, from geometry alone (ours, simulation only).
+"""Where a kinematic path meets the world's hazards, from the static world alone (ours, simulation only).
 
-The risk head learns from recorded failures, and recorded driving hits an obstacle rarely (1.5 % of rec5's
-training steps are unsafe, rollovers included). The planner asks it about 64 candidates per state, most of them
-turns the data never drove. In simulation the answer for a collision is geometry: does the chassis box, carried
-along the candidate's kinematic path, overlap a rock, trunk or log? This is the counterpart of the endpoint
-views of ``data.counterfactual`` for the risk term (``eval.counterfactual_views`` writes both).
+The risk head learns from recorded failures, and recorded driving fails rarely (1.5 % of rec5's training steps
+are unsafe). The planner asks it about 64 candidates per state, most of them turns the data never drove. In
+simulation a static answer is at hand: carried along the candidate's kinematic path and rested on the terrain,
+does the chassis box overlap a rock, trunk or log (the env's ``collision``), or does the body tilt past
+``max_tilt_deg`` (where rollovers start)? This is the counterpart of the endpoint views of
+``data.counterfactual`` for the risk term (``eval.counterfactual_views`` writes both). It is not physics: the
+wheels climb small rocks, and a rollover needs speed or a turn on the slope as well.
 
 Obstacles are reduced to horizontal discs: each static ``obstacle_*`` geom of the compiled world (spheres,
 capsules; MuJoCo places them, so the orientation convention is MuJoCo's own) is sampled along its axis every
@@ -115,18 +117,22 @@ def contacts(discs: np.ndarray, poses: np.ndarray, footprint: Footprint) -> np.n
     return hit.any(-1).reshape(poses.shape[:-1])
 
 
-class ChassisContact:
-    """``hits(poses [..., 3]) -> bool [...]``: whether the robot, resting on the terrain at each (x, y, yaw) of the
-    env's world, has its chassis box in contact with an obstacle, as MuJoCo's own collision finds it (the
-    env's ``collision`` failure is that contact). Static: the robot is placed as ``env.resting_qpos`` places it
-    and settled by the 1 cm it is dropped from; wheels riding up a rock are not modelled.
+class StaticHazards:
+    """The robot resting on the terrain at (x, y, yaw) poses of the env's world, placed as ``env.resting_qpos``
+    places it (settled by the 1 cm it is dropped from): ``contact`` where MuJoCo's own collision finds its
+    chassis box on an obstacle (the env's ``collision`` failure is that contact), ``steep`` where its up axis
+    tilts more than ``max_tilt_deg`` from vertical; ``hits`` is either.
 
-    The discs above are a prefilter only (inflated by ``margin``): on 230 of rec5's recorded path poses that
-    the discs alone flagged, MuJoCo found the contact at 88, and the discs missed 1 of 2,965 others
-    (2026-12-25), so the exact test runs where the discs say it may."""
+    The discs above are a prefilter for the contact only (inflated by ``margin``): on 230 of rec5's recorded
+    path poses that the discs alone flagged, MuJoCo found the contact at 88, and the discs missed 1 of 2,965
+    others (2026-12-25), so the exact test runs where the discs say it may. The tilt of 30 deg: of rec5's 8,000
+    recorded 3.4 s futures (views6's anchors), those whose resting tilt passes 15 / 25 / 30 / 35 deg somewhere
+    end in a recorded failure in 12 / 13 / 38 / 45 % of cases (2026-12-25; the env's rollover is 55 deg)."""
 
-    def __init__(self, env, margin: float = 0.05, batch: int = 4096):
+    def __init__(self, env, margin: float = 0.05, max_tilt_deg: float = 30.0, batch: int = 4096):
         import jax
+
+        from feelwm_jax import geometry as geo
 
         robot = env.cfg.robot
         self.footprint = footprint_for(robot)
@@ -137,19 +143,29 @@ class ChassisContact:
         if self.chassis < 0:
             raise ValueError(f"robot {robot!r} has no geom named 'chassis'")
         self.obstacles = np.array([geom(g).startswith("obstacle_") for g in range(self.model.ngeom)])
+        self.terrain = env.world.terrain
         discs = obstacle_discs(env.world, self.footprint)
         self.discs = np.concatenate([discs[:, :2], discs[:, 2:] + margin], 1)
         self.batch = int(batch)
+        self.min_up_z = float(np.cos(np.deg2rad(max_tilt_deg)))
         self._rest = jax.jit(jax.vmap(env.resting_qpos))
+        self._up_z = jax.jit(jax.vmap(lambda x, y, yaw: geo.up_z_from_quat(env.resting_qpos(x, y, yaw)[3:7])))
 
-    def _exact(self, pose_rows: np.ndarray) -> np.ndarray:
+    def _batched(self, fn, pose_rows: np.ndarray) -> np.ndarray:
+        """``fn`` over fixed-size batches of pose rows (one compiled shape), the last one padded."""
         import jax.numpy as jnp
 
-        out = np.zeros(len(pose_rows), bool)
+        out = []
         for s in range(0, len(pose_rows), self.batch):
             chunk = pose_rows[s:s + self.batch].astype(np.float32)
             pad = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch - len(chunk), 0)])
-            qpos = np.asarray(self._rest(*(jnp.asarray(pad[:, i]) for i in range(3))))[: len(chunk)]
+            out.append(np.asarray(fn(*(jnp.asarray(pad[:, i]) for i in range(3))))[: len(chunk)])
+        return np.concatenate(out)
+
+    def _exact_contact(self, pose_rows: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(pose_rows), bool)
+        for s in range(0, len(pose_rows), self.batch):
+            qpos = self._batched(self._rest, pose_rows[s:s + self.batch])
             for i, q in enumerate(qpos):
                 self.data.qpos[:] = q
                 self.data.qpos[2] -= 0.01  # resting_qpos drops the robot from 1 cm
@@ -161,28 +177,41 @@ class ChassisContact:
                                          | ((g2 == self.chassis) & self.obstacles[g1])))
         return out
 
-    def hits(self, poses: np.ndarray) -> np.ndarray:
+    def contact(self, poses: np.ndarray) -> np.ndarray:
         flat = np.asarray(poses, np.float64).reshape(-1, 3)
         near = np.concatenate([contacts(self.discs, flat[s:s + 8192], self.footprint)
                                for s in range(0, len(flat), 8192)]) if len(flat) else np.zeros(0, bool)
         out = np.zeros(len(flat), bool)
         if near.any():
-            out[near] = self._exact(flat[near])
+            out[near] = self._exact_contact(flat[near])
         return out.reshape(np.shape(poses)[:-1])
 
+    def steep(self, poses: np.ndarray) -> np.ndarray:
+        flat = np.asarray(poses, np.float64).reshape(-1, 3)
+        if not len(flat):
+            return np.zeros(np.shape(poses)[:-1], bool)
+        return (self._batched(self._up_z, flat) < self.min_up_z).reshape(np.shape(poses)[:-1])
 
-def collision_labels(hits, pose: np.ndarray, actions: np.ndarray, interval: float = 1.0,
-                     substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Per step of each action sequence, whether its kinematic path has hit an obstacle by ``interval`` s after
-    the step: ``hits`` (``ChassisContact.hits``), pose [..., 3], actions [..., K, H, 4] -> (labels bool
-    [..., K, H], first contact time [..., K] s, inf where none).
+    def hits(self, poses: np.ndarray) -> np.ndarray:
+        return self.contact(poses) | self.steep(poses)
+
+
+def hazard_labels(hits, pose: np.ndarray, actions: np.ndarray, interval: float = 1.0,
+                  substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Per step of each action sequence, whether its kinematic path has met a hazard by ``interval`` s after
+    the step: ``hits`` (e.g. ``StaticHazards.hits``), pose [..., 3], actions [..., K, H, 4] -> (labels bool
+    [..., K, H], first time [..., K] s, inf where none).
 
     ``data.features.failure_labels``'s rule (a failure within ``interval`` after the step), except that the
     steps after the contact stay unsafe: recorded episodes end at a failure, a kinematic path drives on, and the
     planner's mean risk over the steps should count an early hit as worse than a late one."""
     pose = np.broadcast_to(np.asarray(pose)[..., None, :], (*actions.shape[:-2], 3))
     poses, times = kinematic_path(pose, actions, substeps)
-    hit = hits(poses)
+    return labels_from_path(hits(poses), times, actions, interval)
+
+
+def labels_from_path(hit: np.ndarray, times: np.ndarray, actions: np.ndarray, interval: float = 1.0):
+    """``hazard_labels`` from the hazards already found along ``kinematic_path``: hit / times [..., S]."""
     first = np.where(hit.any(-1), np.where(hit, times, np.inf).min(-1), np.inf)
     step_end = np.cumsum(actions[..., 3], -1)
     return first[..., None] <= step_end + interval + 1e-6, first
