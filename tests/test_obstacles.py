@@ -13,8 +13,13 @@ from feelwm_jax.sim.env import EnvConfig, RoughTerrainEnv
 
 
 @pytest.fixture(scope="module")
-def hazards():
-    return ob.StaticHazards(RoughTerrainEnv(EnvConfig(robot="husky"), num_worlds=1), batch=64)
+def env():
+    return RoughTerrainEnv(EnvConfig(robot="husky"), num_worlds=1)
+
+
+@pytest.fixture(scope="module")
+def hazards(env):
+    return ob.StaticHazards(env, batch=64)
 
 
 def _clear_rock(hazards):
@@ -73,7 +78,7 @@ def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_roc
     assert not labels_away.any() and np.isinf(first_away[0])
 
 
-def test_steep_ground_is_flagged_and_flat_ground_is_not(hazards):
+def test_steep_ground_is_flagged_and_flat_ground_is_not(env, hazards):
     terrain = hazards.terrain
     ys, xs = np.nonzero(terrain.slope_deg > 40.0)
     flat_ys, flat_xs = np.nonzero(terrain.slope_deg < 3.0)
@@ -87,6 +92,9 @@ def test_steep_ground_is_flagged_and_flat_ground_is_not(hazards):
     steep = hazards.steep(to_pose(ys[pick], xs[pick]))
     assert steep.mean() > 0.5
     assert not hazards.steep(to_pose(flat_ys[flat], flat_xs[flat])).any()
+    assert not ob.StaticHazards(env, max_tilt_deg=0.0, batch=64).steep(to_pose(ys[pick], xs[pick])).any()
+    with pytest.raises(ValueError, match="max_tilt_deg"):
+        ob.StaticHazards(env, max_tilt_deg=90.0)
 
 
 def test_robots_without_a_footprint_are_refused():

@@ -69,6 +69,7 @@ def cmd_build_views(args) -> int:
                                  model_overrides=args.model or (), model_label="--model").model
         summary = build_counterfactual_views(args.dataset, args.out, model_cfg, anchors=args.anchors,
                                              candidates=args.candidates, risk_candidates=args.risk_candidates,
+                                             max_tilt_deg=args.max_tilt_deg,
                                              seed=args.seed,
                                              log=lambda m: print(m, flush=True))
     except (DatasetError, FileNotFoundError, ValueError) as e:
@@ -85,7 +86,10 @@ def _register_build_views(add) -> None:
     v.add_argument("--candidates", type=int, default=4, help="planner-prior action sequences per present frame")
     v.add_argument("--risk-candidates", type=int, default=0,
                    help="further planner-prior sequences per frame, not rendered: with the rendered ones they form "
-                        "the risk pool, each labelled by whether its kinematic path meets an obstacle (Husky)")
+                        "the risk pool, each labelled by whether its kinematic path meets an obstacle or tilts "
+                        "past --max-tilt-deg (Husky)")
+    v.add_argument("--max-tilt-deg", type=float, default=30.0,
+                   help="resting tilt that labels a path pose unsafe (0: obstacle contacts only)")
     v.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="the model preset (context frames)")
     v.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE", help="ModelConfig overrides, as train's")
     v.add_argument("--seed", type=int, default=0)

@@ -30,13 +30,14 @@ def _env_for(manifest: dict, worlds: int):
 
 
 def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int, candidates: int,
-                               risk_candidates: int = 0, seed: int = 0, schedule=PLANNER_STEP_DURATIONS_S,
-                               batch: int = 256, log=print) -> dict:
+                               risk_candidates: int = 0, max_tilt_deg: float = 30.0, seed: int = 0,
+                               schedule=PLANNER_STEP_DURATIONS_S, batch: int = 256, log=print) -> dict:
     """Write ``out`` (a folder: ``views.npz`` + ``summary.json``) with ``anchors`` present frames of ``ds``'s
     training split whose recorded future spans the schedule, ``candidates`` action sequences each (the recorded
     one, then planner-prior draws) and their rendered endpoint tokens. ``risk_candidates`` > 0 adds the risk
-    pool: the rendered candidates and that many more prior draws, each with per-step collision labels
-    (``sim.obstacles``)."""
+    pool: the rendered candidates and that many more prior draws, each with per-step hazard labels
+    (``sim.obstacles.StaticHazards``: an obstacle contact, or a resting tilt past ``max_tilt_deg``; 0: contacts
+    only)."""
     from feelwm_jax.plan import planner_prior_actions
     from feelwm_jax.sim import control as ctl
 
@@ -78,7 +79,7 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
                                                            .reshape(anchors * risk_candidates, -1, 4)), t))
         pool = np.concatenate([actions, extra[:, t - 1:].reshape(anchors, risk_candidates, -1, 4)], 1)
         labels, risk_summary = label_risk_pool(_env_for(manifest, 1), poses, pool, recorded, t,
-                                               float(manifest.get("label_interval_s", 1.0)))
+                                               float(manifest.get("label_interval_s", 1.0)), max_tilt_deg)
         risk = {"risk_actions": pool.astype(np.float32), "risk_labels": labels.astype(np.uint8)}
         log(f"risk pool: {pool.shape[1]} candidates per anchor, {risk_summary['candidates_hit']:.3f} hit "
             f"({time.perf_counter() - t0:.0f} s)")
@@ -95,14 +96,15 @@ def build_counterfactual_views(ds, out, model_cfg: ModelConfig, *, anchors: int,
     return summary
 
 
-def label_risk_pool(env, poses, pool, recorded, t: int, interval: float) -> tuple[np.ndarray, dict]:
+def label_risk_pool(env, poses, pool, recorded, t: int, interval: float,
+                    max_tilt_deg: float = 30.0) -> tuple[np.ndarray, dict]:
     """Hazard labels [M, K, H] of the pool's candidates (``sim.obstacles.StaticHazards`` along each kinematic
     path: an obstacle contact or a steep resting tilt) and a summary: hit rates (each kind alone, too), and the
     recorded candidate's labels against the dataset's recorded failure labels on its valid steps (the static
     test counts a rock the wheels would climb, a slope driven slowly)."""
     from feelwm_jax.sim.obstacles import StaticHazards, kinematic_path, labels_from_path
 
-    hazards = StaticHazards(env)
+    hazards = StaticHazards(env, max_tilt_deg=max_tilt_deg)
     pool = pool.astype(np.float64)
     path, times = kinematic_path(np.broadcast_to(poses.astype(np.float64)[:, None], (*pool.shape[:2], 3)), pool, 4)
     contact, steep = hazards.contact(path), hazards.steep(path)
@@ -110,7 +112,8 @@ def label_risk_pool(env, poses, pool, recorded, t: int, interval: float) -> tupl
     valid = np.asarray(recorded.valid) > 0.5
     geo_hit = (labels[:, 0] & valid).any(1)
     data_hit = ((np.asarray(recorded.labels) > 0.5) & valid).any(1)
-    return labels, {"candidates_hit": float(np.isfinite(first).mean()), "steps_unsafe": float(labels.mean()),
+    return labels, {"max_tilt_deg": max_tilt_deg,
+                    "candidates_hit": float(np.isfinite(first).mean()), "steps_unsafe": float(labels.mean()),
                     "candidates_contact": float(contact.any(-1).mean()),
                     "candidates_steep": float(steep.any(-1).mean()),
                     "recorded_hazard_hit": int(geo_hit.sum()), "recorded_failure_ahead": int(data_hit.sum()),

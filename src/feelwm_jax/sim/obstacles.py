@@ -121,7 +121,7 @@ class StaticHazards:
     """The robot resting on the terrain at (x, y, yaw) poses of the env's world, placed as ``env.resting_qpos``
     places it (settled by the 1 cm it is dropped from): ``contact`` where MuJoCo's own collision finds its
     chassis box on an obstacle (the env's ``collision`` failure is that contact), ``steep`` where its up axis
-    tilts more than ``max_tilt_deg`` from vertical; ``hits`` is either.
+    tilts more than ``max_tilt_deg`` from vertical (0: never); ``hits`` is either.
 
     The discs above are a prefilter for the contact only (inflated by ``margin``): on 230 of rec5's recorded
     path poses that the discs alone flagged, MuJoCo found the contact at 88, and the discs missed 1 of 2,965
@@ -147,7 +147,9 @@ class StaticHazards:
         discs = obstacle_discs(env.world, self.footprint)
         self.discs = np.concatenate([discs[:, :2], discs[:, 2:] + margin], 1)
         self.batch = int(batch)
-        self.min_up_z = float(np.cos(np.deg2rad(max_tilt_deg)))
+        if not 0 <= max_tilt_deg < 90:
+            raise ValueError(f"max_tilt_deg must be in [0, 90) (0: no tilt hazard), got {max_tilt_deg}")
+        self.min_up_z = float(np.cos(np.deg2rad(max_tilt_deg))) if max_tilt_deg > 0 else -np.inf
         self._rest = jax.jit(jax.vmap(env.resting_qpos))
         self._up_z = jax.jit(jax.vmap(lambda x, y, yaw: geo.up_z_from_quat(env.resting_qpos(x, y, yaw)[3:7])))
 
