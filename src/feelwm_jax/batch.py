@@ -26,7 +26,7 @@ class Views(NamedTuple):
     actions: jax.Array  # [C, T+H-1, 4] the recorded past actions, then the candidate's H future actions
     end_tokens: jax.Array  # [C, N, E] the encoded view at the candidate's kinematic endpoint
     # With a risk pool (``feelwm build-views --risk-candidates``), else None: per future step, whether the
-    # candidate's kinematic path has met an obstacle within the label interval (``sim.obstacles``), and which
+    # candidate's kinematic path has met a hazard within the label interval (``sim.obstacles``), and which
     # samples carry a rendered view (risk-only samples have zero end_tokens, excluded from the visual loss).
     labels: jax.Array | None = None  # [C, H]
     has_view: jax.Array | None = None  # [C]

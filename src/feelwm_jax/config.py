@@ -191,9 +191,10 @@ class TrainConfig:
     # control 25 %), forest 30 % (C7off 55 %). Not the default.
     counterfactual_weight: float = 0.0
     # With a risk pool in the views (``feelwm build-views --risk-candidates``): the failure head's BCE on the
-    # views' collision labels (``sim.obstacles``: the candidate's kinematic path meets a rock, trunk or log),
-    # times this weight, on top of the recorded failures. Risk-only samples are drawn half from candidates that
-    # hit, half from the others (``--risk-views-per-batch``), so the BCE is unweighted. 0 = off.
+    # views' hazard labels (``sim.obstacles``: the candidate's kinematic path meets a rock, trunk or log, or
+    # tilts past ``--max-tilt-deg``), times this weight, on top of the recorded failures. Risk-only samples are
+    # drawn half from candidates that hit, half from the others (``--risk-views-per-batch``), so the BCE is
+    # unweighted. 0 = off.
     counterfactual_risk_weight: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per

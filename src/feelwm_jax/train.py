@@ -124,7 +124,8 @@ def counterfactual_loss(params, cfg: Config, views: Views) -> tuple[jax.Array, j
     """(visual, risk) losses of the counterfactual samples, rolled out as the planner rolls out (no teacher
     forcing: only the context is recorded; no dropout). Visual: the autoregressive endpoint against the rendered
     endpoint view, on the samples that have one. Risk (None without labels or a failure head, or at weight 0):
-    the failure head's unweighted BCE on the collision labels of every step (the planner averages all H)."""
+    the failure head's unweighted BCE on the hazard labels of every step of every sample, rendered or not (the
+    planner averages all H steps' risk)."""
     c = views.tokens.shape[0]
     out = batched_forward(params, cfg, Batch(views.tokens, views.proprio, views.actions, None, None, None),
                           jnp.zeros((c,), bool), None)
