@@ -194,7 +194,9 @@ class TrainConfig:
     # views' hazard labels (``sim.obstacles``: the candidate's kinematic path meets a rock, trunk or log, or
     # tilts past ``--max-tilt-deg``), times this weight, on top of the recorded failures. Risk-only samples are
     # drawn half from candidates that hit, half from the others (``--risk-views-per-batch``), so the BCE is
-    # unweighted. 0 = off.
+    # unweighted. Measured (README, "Counterfactual hazard labels"): weight 1 with C7cf's views, 3,000 steps from
+    # C7off: hill 35 % (C7cf) -> 0 % with contact labels only (every loop rolls over on the first slope), 15 %
+    # with contacts and tilt; forest without a collision (contacts only). 0 = off, the default.
     counterfactual_risk_weight: float = 0.0
     step_durations_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0)  # dt per sample (paper)
     # H-step duration schedules drawn like one more dt each (ours, the default; () = the paper's one dt per
