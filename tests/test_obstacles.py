@@ -30,7 +30,7 @@ def _clear_rock(hazards):
         west = (d[:, 0] < x - 0.5) & (d[:, 0] > x - 4.5) & (np.abs(d[:, 1] - y) < 1.5)
         if not west.any():
             return d[i]
-    pytest.skip("no rock with a clear western approach in this world")
+    raise AssertionError("the offroad world has no rock with a clear western approach: the world changed")
 
 
 def test_kinematic_path_ends_each_step_where_compose_pose_changes_does():
@@ -82,8 +82,7 @@ def test_steep_ground_is_flagged_and_flat_ground_is_not(env, hazards):
     terrain = hazards.terrain
     ys, xs = np.nonzero(terrain.slope_deg > 40.0)
     flat_ys, flat_xs = np.nonzero(terrain.slope_deg < 3.0)
-    if not len(ys):
-        pytest.skip("no slope above 40 deg in this world")
+    assert len(ys), "the offroad world has no slope above 40 deg: the world changed"
     rng = np.random.default_rng(0)
     pick = rng.choice(len(ys), size=min(40, len(ys)), replace=False)
     flat = rng.choice(len(flat_ys), size=40, replace=False)
