@@ -92,8 +92,7 @@ def test_views_reach_the_train_step_only_with_their_weight(built, tmp_path):
     t = cfg.model.context_frames
     for future in batch.views.actions[:, t - 1:]:
         assert np.min(np.abs(stored - future).max(axis=(1, 2))) < 1e-6  # one of the stored candidates
-    m = one_step_metrics(cfg, batch)
-    assert float(m["finite"]) == 1.0 and float(m["loss_views"]) > 0
+    # The train step with these views (loss_views > 0) is checked with the risk samples below: one compile.
     other = tmp_path / "other"
     write_small_dataset(tmp_path / "episodes", other, episodes=4)
     with pytest.raises(DatasetError, match="was built from"):
@@ -139,7 +138,7 @@ def test_risk_views_are_drawn_half_from_hits_and_train_the_failure_head(built, t
         match = np.abs(z["risk_actions"].reshape(-1, 8, 4) - future).max(axis=(1, 2)) < 1e-6
         np.testing.assert_array_equal(z["risk_labels"].reshape(-1, 8)[np.argmax(match)], lab)
     m = one_step_metrics(cfg, batch)
-    assert float(m["finite"]) == 1.0 and float(m["loss_views_risk"]) > 0
+    assert float(m["finite"]) == 1.0 and float(m["loss_views"]) > 0 and float(m["loss_views_risk"]) > 0
     without = tmp_path / "without"
     without.mkdir()
     (without / "summary.json").write_text((out / "summary.json").read_text())

@@ -62,7 +62,7 @@ def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_roc
     speed, start = 1.0, 3.0
     dts = np.asarray(PLANNER_STEP_DURATIONS_S)
     drive = np.stack([speed * dts, 0 * dts, 0 * dts, dts], -1)[None]  # [1, 8, 4] straight east
-    labels, first = ob.hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), drive, interval=1.0)
+    labels, first = ob.path_hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), drive, interval=1.0)
     assert labels.shape == (1, 8) and np.isfinite(first[0])
     # The chassis front (0.40 m ahead of the origin) meets the disc's edge: within a substep and the rock's
     # real shape of the disc estimate.
@@ -74,7 +74,7 @@ def test_labels_turn_unsafe_one_interval_before_a_straight_drive_reaches_the_roc
     # Driving away from it never meets it.
     away = drive.copy()
     away[..., 0] *= -1
-    labels_away, first_away = ob.hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), away)
+    labels_away, first_away = ob.path_hazard_labels(hazards.contact, np.array([x - start, y, 0.0]), away)
     assert not labels_away.any() and np.isinf(first_away[0])
 
 

@@ -198,8 +198,8 @@ class StaticHazards:
         return self.contact(poses) | self.steep(poses)
 
 
-def hazard_labels(hits, pose: np.ndarray, actions: np.ndarray, interval: float = 1.0,
-                  substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def path_hazard_labels(hits, pose: np.ndarray, actions: np.ndarray, interval: float = 1.0,
+                       substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Per step of each action sequence, whether its kinematic path has met a hazard by ``interval`` s after
     the step: ``hits`` (e.g. ``StaticHazards.hits``), pose [..., 3], actions [..., K, H, 4] -> (labels bool
     [..., K, H], first time [..., K] s, inf where none).
@@ -213,7 +213,7 @@ def hazard_labels(hits, pose: np.ndarray, actions: np.ndarray, interval: float =
 
 
 def labels_from_path(hit: np.ndarray, times: np.ndarray, actions: np.ndarray, interval: float = 1.0):
-    """``hazard_labels`` from the hazards already found along ``kinematic_path``: hit / times [..., S]."""
+    """``path_hazard_labels`` from the hazards already found along ``kinematic_path``: hit / times [..., S]."""
     first = np.where(hit.any(-1), np.where(hit, times, np.inf).min(-1), np.inf)
     step_end = np.cumsum(actions[..., 3], -1)
     return first[..., None] <= step_end + interval + 1e-6, first
