@@ -28,14 +28,6 @@ def tiny_config(dataset, weight: float = 0.0, risk_weight: float = 0.0) -> confi
                                                               counterfactual_risk_weight=risk_weight))
 
 
-def one_step_metrics(cfg, batch) -> dict:
-    """The metrics of one train step from a fresh state on ``batch``."""
-    optimizer = train.make_optimizer(cfg.train, 10)
-    step = train.make_train_step(cfg, optimizer, 10)
-    _, m = step(train.init_train_state(jax.random.key(0), cfg, optimizer), batch, jnp.float32(1.0))
-    return m
-
-
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     ds = tmp_path_factory.mktemp("ds") / "ds"
@@ -137,7 +129,9 @@ def test_risk_views_are_drawn_half_from_hits_and_train_the_failure_head(built, t
     for future, lab in zip(v.actions[2:, t - 1:], v.labels[2:], strict=True):
         match = np.abs(z["risk_actions"].reshape(-1, 8, 4) - future).max(axis=(1, 2)) < 1e-6
         np.testing.assert_array_equal(z["risk_labels"].reshape(-1, 8)[np.argmax(match)], lab)
-    m = one_step_metrics(cfg, batch)
+    optimizer = train.make_optimizer(cfg.train, 10)
+    step = train.make_train_step(cfg, optimizer, 10)
+    _, m = step(train.init_train_state(jax.random.key(0), cfg, optimizer), batch, jnp.float32(1.0))
     assert float(m["finite"]) == 1.0 and float(m["loss_views"]) > 0 and float(m["loss_views_risk"]) > 0
     without = tmp_path / "without"
     without.mkdir()
