@@ -173,3 +173,19 @@ def test_bad_start_noise_is_refused(tmp_path, capsys):
     assert cli.main(["eval", "closed-loop", "--controllers", "reference", "--route", "park", "--start-lateral", "-1",
                      "--out", str(tmp_path / "r")]) == 2
     assert "--start-lateral must be >= 0" in capsys.readouterr().err
+
+
+def test_checkpoints_of_one_run_get_distinct_labels(tmp_path):
+    """A training-length curve (several checkpoints of one run in one evaluation) needs one method name per
+    checkpoint: the step folder is added where runs share a name, a position where nothing else tells them
+    apart; a lone run keeps its name."""
+    from feelwm_jax.cli.eval import _checkpoint_labels
+
+    ckpts = [tmp_path / "full" / "checkpoints" / f"step_{s:08d}" for s in (500, 1000)]
+    for c in ckpts:
+        c.mkdir(parents=True)
+        (c / "meta.json").write_text("{}")
+    (tmp_path / "other").mkdir()
+    assert _checkpoint_labels([*ckpts, tmp_path / "other"]) == ["full/step_00000500", "full/step_00001000", "other"]
+    assert _checkpoint_labels([tmp_path / "full", ckpts[0]]) == ["full #0", "full/step_00000500"]
+    assert _checkpoint_labels([ckpts[0], ckpts[0]]) == ["full/step_00000500", "full/step_00000500 #1"]

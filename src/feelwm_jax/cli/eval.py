@@ -53,8 +53,7 @@ def cmd_eval_closed_loop(args) -> int:
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
     methods, params = [], []
-    for c, m in zip(args.ckpt, models, strict=True):
-        label = _checkpoint_label(c)
+    for label, m in zip(_checkpoint_labels(args.ckpt), models, strict=True):
         lambdas = args.lambda_fail if m.model_cfg.physical_heads else [0.0]
         for lam in lambdas:
             name = f"{label} ({m.model_cfg.variant})" + (f" lambda={lam:g}" if m.model_cfg.physical_heads else "")
@@ -97,6 +96,19 @@ def _checkpoint_label(path) -> str:
     return Path(path).name if not (Path(path) / "meta.json").exists() else Path(path).parent.parent.name
 
 
+def _checkpoint_labels(paths) -> list[str]:
+    """One distinct label per --ckpt: its run's name; where several share a run (checkpoints of one training,
+    a training-length curve), a checkpoint folder adds its step folder, anything else its position (#i)."""
+    runs = [_checkpoint_label(p) for p in paths]
+    labels: list[str] = []
+    for i, (p, run) in enumerate(zip(paths, runs, strict=True)):
+        label = run
+        if runs.count(run) > 1:
+            label = f"{run}/{Path(p).name}" if (Path(p) / "meta.json").exists() else f"{run} #{i}"
+        labels.append(label if label not in labels else f"{label} #{i}")
+    return labels
+
+
 def cmd_eval_fidelity(args) -> int:
     try:
         ranking = CandidateFidelityConfig(worlds=args.worlds, snapshots=args.snapshots,
@@ -106,12 +118,9 @@ def cmd_eval_fidelity(args) -> int:
         if args.batches < 1 or args.batch_size < 2:
             raise ValueError("--batches must be >= 1 and --batch-size >= 2 (the shuffle gap pairs samples)")
         models = {}
-        for c in args.ckpt:
+        for c, label in zip(args.ckpt, _checkpoint_labels(args.ckpt), strict=True):
             m = load_model(c, args.dataset)
-            name = f"{_checkpoint_label(c)} ({m.model_cfg.variant})"
-            if name in models:
-                name = f"{name} #{len(models)}"
-            models[name] = m
+            models[f"{label} ({m.model_cfg.variant})"] = m
         if args.driver == "model":
             ranking = dataclasses.replace(ranking, driver=next(iter(models)))
         pcfg = _with_planner_args(planner_for(next(iter(models.values())).model_cfg, args.candidates, 1), args)
@@ -130,12 +139,8 @@ def cmd_eval_physical(args) -> int:
         if args.batches < 1 or args.batch_size < 1:
             raise ValueError("--batches and --batch-size must be >= 1")
         models = {}
-        for c in args.ckpt:
-            m = load_model(c, args.dataset)
-            name = _checkpoint_label(c)
-            if name in models:
-                name = f"{name} #{len(models)}"
-            models[name] = m
+        for c, label in zip(args.ckpt, _checkpoint_labels(args.ckpt), strict=True):
+            models[label] = load_model(c, args.dataset)
         result = evaluate_physical(models, args.out, args.horizon_steps, args.batches, args.batch_size, args.seed)
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from e
@@ -149,10 +154,9 @@ def cmd_eval_physical(args) -> int:
 def cmd_eval_open_loop(args) -> int:
     try:
         models = {}
-        for c in args.ckpt:
+        for c, label in zip(args.ckpt, _checkpoint_labels(args.ckpt), strict=True):
             m = load_model(c, args.dataset)
-            name = f"{_checkpoint_label(c)} ({m.model_cfg.variant})"
-            models[name if name not in models else f"{name} #{len(models)}"] = m
+            models[f"{label} ({m.model_cfg.variant})"] = m
         dataset = Path(args.dataset) if args.dataset else (next(iter(models.values())).dataset if models else None)
         if dataset is None:
             raise ValueError("give --dataset (or a --ckpt that records its dataset)")
