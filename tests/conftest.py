@@ -1,12 +1,22 @@
 """Shared, module-scoped setups: compiled functions are reused across tests (XLA compiles dominate)."""
 
 import dataclasses
+import os
+from pathlib import Path
 
-import jax
+# One persistent XLA compilation cache for the whole run: the pytest workers (each test file on one of two
+# processes) and the subprocesses they start (CLI runs, the sharded checks) compile many of the same programs
+# (the tiny train step, env steps, planners); with the cache only the first compiles. A user's own
+# JAX_COMPILATION_CACHE_DIR wins. Entries are keyed by the program, the compile options and the jax version.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+
+import jax  # after the cache variable, which jax reads when it is imported
 import pytest
 
 from feelwm_jax import config, model, train
 from feelwm_jax.data.synthetic import SyntheticSource
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])  # if jax came in earlier
 
 # Steps of the shared tiny training run; one compiled train_step serves every test using it.
 TOTAL_STEPS = 200
