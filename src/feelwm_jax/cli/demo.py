@@ -33,8 +33,11 @@ class DemoConfig:
     collect_episodes: int = 16
     collect_seconds: float = 20.0
     collect_worlds: int = 16
-    train_steps: int = 100
-    batch_size: int = 8
+    # C4's recipe at a demo's length: depth 2 trains 2.3x the samples/s of the preset's 4 layers here
+    # (benchmarks/README.md, train_step); C4 took 6,000 steps to navigate park, more than 20 minutes allow.
+    train_steps: int = 400
+    batch_size: int = 16
+    model: tuple[str, ...] = ("depth=2",)  # ModelConfig overrides, as `feelwm train --model`
     route: str = "forest"
     until_goal: int | None = 1  # the forest route's first 20 m (rock detour included), to fit the time budget
     episodes: int = 2  # per method
@@ -70,9 +73,11 @@ def run_demo(cfg: DemoConfig, log=say) -> dict:
     else:
         log(f"[demo] reusing {ds}")
     stage("dataset", t)
-    log(f"[demo] 3/5 train visual / noprop / full, {cfg.train_steps} steps each, batch {cfg.batch_size}")
+    log(f"[demo] 3/5 train visual / noprop / full, {cfg.train_steps} steps each, batch {cfg.batch_size}, "
+        f"{cfg.preset} preset with {' '.join(cfg.model) or 'no overrides'}")
     t = time.perf_counter()
-    runs = pipeline.train_variants(ds, out / "runs", cfg.preset, cfg.train_steps, cfg.batch_size, cfg.seed, log=log)
+    runs = pipeline.train_variants(ds, out / "runs", cfg.preset, cfg.train_steps, cfg.batch_size, cfg.seed, log=log,
+                                   model_overrides=cfg.model)
     stage("train", t)
     models = pipeline.load_variants(runs)
     methods, params = pipeline.compared_methods(models)
@@ -85,8 +90,8 @@ def run_demo(cfg: DemoConfig, log=say) -> dict:
         f"{cfg.episodes} episodes -> {out / 'report'}")
     t = time.perf_counter()
     notes = [f"`feelwm demo`: {summary['episodes']} collected episodes, {cfg.train_steps} training steps per "
-             f"variant at batch {cfg.batch_size} ({cfg.preset} preset): a very small run, so the models are weak "
-             "and the numbers are what they are",
+             f"variant at batch {cfg.batch_size} ({cfg.preset} preset, {' '.join(cfg.model) or 'as is'}): a very "
+             "small run, so the models are weak and the numbers are what they are",
              f"planner: {cfg.candidates} candidates x {cfg.iterations} CEM iteration(s) (paper: 64 x 2)"]
     results = pipeline.evaluate_routes(methods, params, encoder, stats, [route], cfg.episodes, out / "report",
                                        pcfg, seed=cfg.seed, goal_spacing_m=cfg.goal_spacing_m,
