@@ -37,6 +37,9 @@ def main(argv=None) -> int:
     p.add_argument("--train-steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--routes", nargs="+", default=["park", "forest", "hill"])
+    p.add_argument("--train-processes", type=int, default=0,
+                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
+                        "cores than trainings, else one at a time; eval.train_jobs)")
     add_protocol_args(p, candidates=64, iterations=2, episodes=50)
     args = p.parse_args(argv)
     if args.episodes < 1 or args.train_steps < 1:
@@ -50,7 +53,7 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     runs = pipeline.train_variants(args.dataset, args.runs, args.preset, args.train_steps, args.batch_size,
-                                   args.seed)
+                                   args.seed, processes=args.train_processes)
     models = pipeline.load_variants(runs)
     methods, params = pipeline.compared_methods(models)
     encoder, stats = pipeline.shared_encoder(models)

@@ -43,6 +43,9 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--train-steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--train-processes", type=int, default=0,
+                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
+                        "cores than trainings, else one at a time; eval.train_jobs)")
     p.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="ModelConfig overrides for every variant, as in `feelwm train --model` (e.g. depth=2)")
     p.add_argument("--smooth", nargs="+", default=["park"], help="the smooth route set")
@@ -72,7 +75,7 @@ def main(argv=None) -> int:
         options = encoders.options_for(get_preset(args.preset).model) if args.encoder.startswith("patch_") else {}
         build_dataset(out / "episodes", out / "ds", args.encoder, encoder_options=options)
     runs = pipeline.train_variants(out / "ds", out / "models", args.preset, args.train_steps, args.batch_size,
-                                   args.seed, model_overrides=tuple(args.model))
+                                   args.seed, model_overrides=tuple(args.model), processes=args.train_processes)
     models = pipeline.load_variants(runs)
     methods, params = pipeline.compared_methods(models, tuple(args.controllers), args.lambda0)
     encoder, stats = pipeline.shared_encoder(models, robot="anymal")

@@ -32,6 +32,9 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--steps", type=int, default=6000, help="training steps per model")
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
+    p.add_argument("--train-processes", type=int, default=0,
+                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
+                        "cores than trainings, else one at a time; eval.train_jobs)")
     p.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE", help="ModelConfig overrides, as for "
                    "feelwm train")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (paper: three)")
@@ -46,7 +49,7 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         runs = pipeline.train_variants(args.dataset, Path(args.runs) / f"seed{seed}", args.preset, args.steps,
                                        args.batch_size, seed, variants=("noprop", "full"),
-                                       model_overrides=tuple(args.model))
+                                       model_overrides=tuple(args.model), processes=args.train_processes)
         for variant, run in runs.items():
             models[f"{variant}-seed{seed}"] = load_model(run, args.dataset)
     batch_size = args.batch_size or 16

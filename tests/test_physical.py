@@ -130,7 +130,8 @@ def test_experiment_trains_two_variants_on_two_seeds_and_writes_the_figure(datas
     out = tmp_path / "report"
     rc = physical_future.main(["--dataset", str(dataset), "--runs", str(tmp_path / "runs"), "--out", str(out),
                                "--preset", "tiny", "--steps", "2", "--batch-size", "8", "--seeds", "0", "1",
-                               "--batches", "2", "--horizon-steps", "12", "--model", "depth=1"])
+                               "--batches", "2", "--horizon-steps", "12", "--model", "depth=1",
+                               "--train-processes", "1"])
     assert rc == 0
     result = json.loads((out / "physical.json").read_text())
     assert set(result["groups"]) == {"noprop", "full"}

@@ -35,9 +35,10 @@ class DemoConfig:
     collect_worlds: int = 16
     # C4's recipe at a demo's length: depth 2 trains 2.3x the samples/s of the preset's 4 layers here
     # (benchmarks/README.md, train_step); C4 took 6,000 steps to navigate park, more than 20 minutes allow.
-    train_steps: int = 400
+    train_steps: int = 600
     batch_size: int = 16
     model: tuple[str, ...] = ("depth=2",)  # ModelConfig overrides, as `feelwm train --model`
+    train_processes: int = 0  # variants trained side by side (0: pipeline's auto, all three on a <= 3-core CPU)
     route: str = "forest"
     until_goal: int | None = 1  # the forest route's first 20 m (rock detour included), to fit the time budget
     episodes: int = 2  # per method
@@ -77,7 +78,7 @@ def run_demo(cfg: DemoConfig, log=say) -> dict:
         f"{cfg.preset} preset with {' '.join(cfg.model) or 'no overrides'}")
     t = time.perf_counter()
     runs = pipeline.train_variants(ds, out / "runs", cfg.preset, cfg.train_steps, cfg.batch_size, cfg.seed, log=log,
-                                   model_overrides=cfg.model)
+                                   model_overrides=cfg.model, processes=cfg.train_processes)
     stage("train", t)
     models = pipeline.load_variants(runs)
     methods, params = pipeline.compared_methods(models)
@@ -124,4 +125,7 @@ def register(add) -> None:
     d.add_argument("--episodes", type=int, default=None, help=f"episodes per method (default {DemoConfig.episodes})")
     d.add_argument("--train-steps", type=int, default=None, help=f"default {DemoConfig.train_steps}")
     d.add_argument("--seed", type=int, default=None)
+    d.add_argument("--train-processes", type=int, default=None,
+                   help="variants trained side by side, single-threaded each (default: all three on a CPU with "
+                        "at most 3 cores, else 1)")
     d.set_defaults(func=cmd_demo)

@@ -28,7 +28,7 @@ from feelwm_jax import plan as plan_mod
 from feelwm_jax.config import Config, build_config, config_diff
 from feelwm_jax.data.dataset import load_manifest, model_shape
 from feelwm_jax.data.sources import open_source
-from feelwm_jax.eval import say
+from feelwm_jax.eval import say, train_jobs
 from feelwm_jax.eval.closed_loop import LoopConfig, Method
 from feelwm_jax.eval.episodes import run_route
 from feelwm_jax.eval.goals import GOAL_SPACING_M, load_or_record_goals
@@ -45,29 +45,46 @@ CONTROLLER_BY_KIND = {c.kind: c for c in CONTROLLERS}  # what --controllers name
 
 
 def train_variants(dataset, runs_dir, preset: str, steps: int, batch_size: int | None = None, seed: int = 0,
-                   variants=VARIANT_ORDER, log=say, model_overrides: tuple[str, ...] = ()) -> dict[str, Path]:
+                   variants=VARIANT_ORDER, log=say, model_overrides: tuple[str, ...] = (),
+                   processes: int = 1) -> dict[str, Path]:
     """Train each variant on ``dataset`` into ``runs_dir/<variant>`` (``train.run_training``, as ``feelwm
     train`` does; ``model_overrides`` are ModelConfig ``FIELD=VALUE`` items), reusing a run that already
-    finished with the same step count and resuming one that was interrupted."""
+    finished with the same step count and resuming one that was interrupted. ``processes`` > 1: that many
+    single-threaded ``feelwm train`` processes side by side (``train_jobs``; faster on a CPU with few cores),
+    same configs and runs; 0: ``train_jobs.auto_processes``."""
     runs_dir = Path(runs_dir)
-    out = {}
+    out, todo = {}, []
     for v in variants:
         run = runs_dir / v
         cfg = run_config(dataset, preset, v, batch_size, seed, model_overrides)
         check_run_config(run, cfg)
+        out[v] = run
         summary = run / "summary.json"
         if summary.exists() and json.loads(summary.read_text()).get("steps") == steps:
             log(f"[train] reusing {run} ({steps} steps)")
-            out[v] = run
-            continue
+        else:
+            todo.append((v, run, cfg, checkpoint.latest_checkpoint(run / "checkpoints") is not None))
+    log_every, checkpoint_every = max(1, steps // 10), max(1, steps // 4)
+    processes = train_jobs.auto_processes(len(todo)) if processes == 0 else processes
+    if processes > 1 and len(todo) > 1:
+        jobs = []
+        for v, run, _, resume in todo:
+            args = ["--dataset", str(dataset), "--preset", preset, "--variant", v, "--steps", str(steps),
+                    "--log-every", str(log_every), "--checkpoint-every", str(checkpoint_every), "--eval-batches", "2"]
+            args += ["--batch-size", str(batch_size)] if batch_size is not None else []
+            args += ["--seed", str(seed)] if seed is not None else []
+            args += ["--model", *model_overrides] if model_overrides else []
+            jobs.append(train_jobs.TrainJob(v, run, tuple(args + (["--resume"] if resume else []))))
+        log(f"[train] {', '.join(v for v, *_ in todo)}: {steps} steps each at preset {preset}, {processes} "
+            f"single-threaded processes side by side -> {runs_dir}")
+        train_jobs.run_side_by_side(jobs, processes, log=log)
+        return out
+    for v, run, cfg, resume in todo:
         t0 = time.perf_counter()
         log(f"[train] {v}: {steps} steps at preset {preset} -> {run}")
-        train.run_training(cfg, open_source(cfg, dataset), run, steps=steps,
-                           resume=checkpoint.latest_checkpoint(run / "checkpoints") is not None,
-                           log_every=max(1, steps // 10), checkpoint_every=max(1, steps // 4), eval_batches=2,
-                           log=log)
+        train.run_training(cfg, open_source(cfg, dataset), run, steps=steps, resume=resume, log_every=log_every,
+                           checkpoint_every=checkpoint_every, eval_batches=2, log=log)
         log(f"[train] {v} done in {time.perf_counter() - t0:.0f} s")
-        out[v] = run
     return out
 
 
