@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -34,7 +33,7 @@ def one_after_another(a, root: Path) -> float:
     t0 = time.perf_counter()
     for i in range(a.jobs):
         subprocess.run([sys.executable, "-m", "feelwm_jax.cli", "train", *_args(a, i), "--out", str(root / f"seq{i}")],
-                       check=True, capture_output=True, env=dict(os.environ))
+                       check=True, capture_output=True)
     return time.perf_counter() - t0
 
 

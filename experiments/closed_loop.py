@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     from feelwm_jax.cli import UserError
     from feelwm_jax.cli.eval import add_protocol_args, routes_for, start_noise, worlds_mesh
     from feelwm_jax.config import PRESETS
-    from feelwm_jax.eval import pipeline
+    from feelwm_jax.eval import pipeline, train_jobs
     from feelwm_jax.eval.closed_loop import LoopConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -37,9 +37,7 @@ def main(argv=None) -> int:
     p.add_argument("--train-steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--routes", nargs="+", default=["park", "forest", "hill"])
-    p.add_argument("--train-processes", type=int, default=0,
-                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
-                        "cores than trainings, else one at a time; eval.train_jobs)")
+    train_jobs.add_processes_arg(p)
     add_protocol_args(p, candidates=64, iterations=2, episodes=50)
     args = p.parse_args(argv)
     if args.episodes < 1 or args.train_steps < 1:

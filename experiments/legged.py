@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     from feelwm_jax.config import PRESETS, get_preset
     from feelwm_jax.data import collect as collect_mod
     from feelwm_jax.data.dataset import build_dataset
-    from feelwm_jax.eval import pipeline
+    from feelwm_jax.eval import pipeline, train_jobs
     from feelwm_jax.eval.closed_loop import LoopConfig
     from feelwm_jax.sim.env import EnvConfig
 
@@ -43,9 +43,7 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--train-steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--train-processes", type=int, default=0,
-                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
-                        "cores than trainings, else one at a time; eval.train_jobs)")
+    train_jobs.add_processes_arg(p)
     p.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="ModelConfig overrides for every variant, as in `feelwm train --model` (e.g. depth=2)")
     p.add_argument("--smooth", nargs="+", default=["park"], help="the smooth route set")

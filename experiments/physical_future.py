@@ -21,7 +21,7 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     from feelwm_jax.config import PRESETS
-    from feelwm_jax.eval import pipeline
+    from feelwm_jax.eval import pipeline, train_jobs
     from feelwm_jax.eval.models import load_model
     from feelwm_jax.eval.physical import evaluate_physical
 
@@ -32,9 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--steps", type=int, default=6000, help="training steps per model")
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
-    p.add_argument("--train-processes", type=int, default=0,
-                   help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
-                        "cores than trainings, else one at a time; eval.train_jobs)")
+    train_jobs.add_processes_arg(p)
     p.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE", help="ModelConfig overrides, as for "
                    "feelwm train")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (paper: three)")

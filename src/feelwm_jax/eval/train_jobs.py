@@ -44,6 +44,13 @@ def auto_processes(jobs: int) -> int:
     return max(1, jobs) if jax.default_backend() == "cpu" and cores <= jobs else 1
 
 
+def add_processes_arg(parser) -> None:
+    """``--train-processes`` of the scripts that train several models (0: ``auto_processes``)."""
+    parser.add_argument("--train-processes", type=int, default=0,
+                        help="trainings side by side, single-threaded each (0: all at once on a CPU with no more "
+                             "cores than trainings, else one at a time; eval.train_jobs)")
+
+
 def run_side_by_side(jobs: list[TrainJob], processes: int, log=say) -> None:
     """Run ``jobs`` as ``python -m feelwm_jax.cli train`` subprocesses, at most ``processes`` at once, each
     single-threaded, relaying every output line prefixed with the job's name. A failed job does not stop the
